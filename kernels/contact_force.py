@@ -1,0 +1,245 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Hertz-Mindlin contact law with restitution-mapped damping and Coulomb friction with tangential history, and
+the particle-particle force kernel that applies it to every touching pair (atomic adds on both bodies).
+
+Law (verification-data.md section 1, LIGGGHTS/Tsuji form), for overlap delta > 0 and effective radius R*,
+reduced mass m*, effective moduli E*, G*:
+
+* normal elastic ``F_e = K delta^(3/2)``, ``K = 4/3 E* sqrt(R*)``;
+* normal damping ``F_d = -c_n v_n`` with ``c_n = D sqrt(K m*) delta^(1/4)``, ``D = sqrt(5) |beta|``,
+  ``beta = ln e / sqrt(ln^2 e + pi^2)``; ``v_n`` is the normal relative velocity (negative approaching);
+* optional tension clamp: ``F_n = max(F_e + F_d, 0)``;
+* tangential spring ``k_t = 8 G* sqrt(R* delta)`` on the history displacement ``xi`` (world frame), which is
+  first rotated into the current tangent plane keeping its length, then incremented by ``v_t dt``;
+  tangential damping ``c_t = D sqrt(2/3) sqrt(k_t m*)`` (= 2 sqrt(5/6) |beta| sqrt(k_t m*));
+* Coulomb cap ``|F_t| <= mu F_n``: when the spring force ``-k_t xi`` exceeds it the contact slides: the spring
+  is shortened to carry exactly ``mu F_n`` and the dashpot is dropped (LIGGGHTS' rule; keeping the dashpot in
+  the reset spring would reverse the spring at the start of a fast sliding impact, when the dashpot dominates);
+  otherwise spring plus dashpot are capped at ``mu F_n``.
+
+Energy bookkeeping: each call returns the energy dissipated during the step, the normal damping work
+``-F_d v_n dt`` (the damping force actually applied, after the clamp) plus the tangential work not stored in the
+spring, ``-F_t . v_t dt - (E_s,new - E_s,old)`` with ``E_s = k_t |xi|^2 / 2``. It also returns the elastic energy
+stored in the contact, ``2/5 F_e delta + E_s``.
+
+Contact radius: each body's curvature radius ``1/|K_mean|`` at its own contact point is clamped to
+``[r_min, r_max] x r_v`` (r_v its volume-equivalent radius; MFiX's [0.3, 10] by default), and
+``R* = R_A R_B / (R_A + R_B)``.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from sqwarp.kernels.narrowphase import STATUS_CONTACT
+
+
+@wp.struct
+class ContactLaw:
+    """Constants of one contact family (particle-particle or particle-wall)."""
+
+    E_star: float
+    """Effective Young's modulus E* [Pa]."""
+    G_star: float
+    """Effective shear modulus G* [Pa]."""
+    damping: float
+    """sqrt(5) |beta(e)| [-]."""
+    friction: float
+    """Coulomb coefficient mu [-]."""
+    r_min: float
+    """Lower clamp of a curvature radius, in units of the volume-equivalent radius [-]."""
+    r_max: float
+    """Upper clamp of a curvature radius, in units of the volume-equivalent radius [-]."""
+    clamp_tension: int
+    """1: the normal force is clamped at zero."""
+
+
+@wp.func
+def clamp_radius(r: float, r_eq: float, law: ContactLaw) -> float:
+    """Curvature radius [m] clamped to [r_min, r_max] times the volume-equivalent radius."""
+    return wp.clamp(r, law.r_min * r_eq, law.r_max * r_eq)
+
+
+@wp.func
+def hertz_mindlin(
+    delta: float,
+    vn: float,
+    vt: wp.vec3,
+    n: wp.vec3,
+    xi_old: wp.vec3,
+    es_old: float,
+    r_star: float,
+    m_star: float,
+    dt: float,
+    law: ContactLaw,
+):
+    """One step of the contact law (see the module docstring).
+
+    Args:
+        delta: overlap [m], > 0.
+        vn: normal relative velocity of the body the force acts on, along ``n`` [m/s] (< 0 approaching).
+        vt: tangential relative velocity [m/s] (perpendicular to ``n``).
+        n: unit normal, pointing towards the body the force acts on.
+        xi_old: tangential history displacement from the previous step [m].
+        es_old: spring energy stored at the previous step [J].
+        r_star: effective radius [m]. m_star: reduced mass [kg]. dt: time step [s].
+
+    Returns:
+        (F_n [N] >= 0 unless tension is allowed, F_t [N] vec3, xi_new [m], es_new [J], dissipated [J],
+        elastic energy [J]).
+    """
+    sd = wp.sqrt(delta)
+    K = 4.0 / 3.0 * law.E_star * wp.sqrt(r_star)
+    fe = K * delta * sd
+    cn = law.damping * wp.sqrt(K * m_star) * wp.sqrt(sd)
+    fn = fe - cn * vn
+    if law.clamp_tension != 0:
+        fn = wp.max(fn, 0.0)
+    fd = fn - fe  # damping force actually applied
+    # tangential history: rotate into the current tangent plane, keep its length
+    xi = xi_old - n * wp.dot(xi_old, n)
+    lo = wp.length(xi_old)
+    lp = wp.length(xi)
+    if lp > 0.0:
+        xi = xi * (lo / lp)
+    xi = xi + vt * dt
+    kt = 8.0 * law.G_star * wp.sqrt(r_star * delta)
+    ct = law.damping * wp.sqrt(2.0 / 3.0) * wp.sqrt(kt * m_star)
+    fc = law.friction * wp.max(fn, 0.0)
+    fs = -(xi * kt)
+    fsn = wp.length(fs)
+    ft = fs - vt * ct
+    if fsn > fc:
+        # sliding: the spring is shortened to carry the Coulomb force alone (LIGGGHTS' rule); the dashpot is
+        # dropped so the force never exceeds mu F_n and never points along the slip
+        xi = xi * (fc / fsn)
+        ft = fs * (fc / fsn)
+    else:
+        ftn = wp.length(ft)
+        if ftn > fc:
+            ft = ft * (fc / ftn)
+    es = 0.5 * kt * wp.dot(xi, xi)
+    diss = -fd * vn * dt - wp.dot(ft, vt) * dt - (es - es_old)
+    elastic = 0.4 * fe * delta + es
+    return fn, ft, xi, es, diss, elastic
+
+
+@wp.kernel(enable_backward=False)
+def pair_forces(
+    pair_i: wp.array(dtype=wp.int32),
+    pair_j: wp.array(dtype=wp.int32),
+    pair_count: wp.array(dtype=wp.int32),
+    status: wp.array(dtype=wp.int32),
+    normal: wp.array(dtype=wp.vec3),
+    overlap: wp.array(dtype=float),
+    point_a: wp.array(dtype=wp.vec3),
+    point_b: wp.array(dtype=wp.vec3),
+    radii: wp.array(dtype=wp.vec2),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    w: wp.array(dtype=wp.vec3),
+    mass: wp.array(dtype=float),
+    equivalent_radius: wp.array(dtype=float),
+    law: ContactLaw,
+    dt: float,
+    hist_xi: wp.array(dtype=wp.vec3),
+    hist_es: wp.array(dtype=float),
+    # outputs
+    f: wp.array(dtype=wp.vec3),
+    torque: wp.array(dtype=wp.vec3),
+    dissipated: wp.array(dtype=wp.float64),
+    normal_force: wp.array(dtype=float),
+    elastic_energy: wp.array(dtype=float),
+):
+    p = wp.tid()
+    if p >= wp.min(pair_count[0], pair_i.shape[0]):
+        return
+    if status[p] != STATUS_CONTACT:
+        hist_xi[p] = wp.vec3(0.0)
+        hist_es[p] = 0.0
+        normal_force[p] = 0.0
+        elastic_energy[p] = 0.0
+        return
+    i = pair_i[p]
+    j = pair_j[p]
+    n = normal[p]
+    delta = overlap[p]
+    c = 0.5 * (point_a[p] + point_b[p])
+    ra = c - x[i]
+    rb = c - x[j]
+    vrel = (v[j] + wp.cross(w[j], rb)) - (v[i] + wp.cross(w[i], ra))
+    vn = wp.dot(vrel, n)
+    vt = vrel - n * vn
+    rr = radii[p]
+    Ra = clamp_radius(rr[0], equivalent_radius[i], law)
+    Rb = clamp_radius(rr[1], equivalent_radius[j], law)
+    r_star = Ra * Rb / (Ra + Rb)
+    mi = mass[i]
+    mj = mass[j]
+    m_star = mi * mj / (mi + mj)
+    fn, ft, xi, es, diss, el = hertz_mindlin(
+        delta, vn, vt, n, hist_xi[p], hist_es[p], r_star, m_star, dt, law
+    )
+    hist_xi[p] = xi
+    hist_es[p] = es
+    normal_force[p] = fn
+    elastic_energy[p] = el
+    fb = n * fn + ft  # force on B
+    wp.atomic_add(f, j, fb)
+    wp.atomic_sub(f, i, fb)
+    wp.atomic_add(torque, j, wp.cross(rb, fb))
+    wp.atomic_sub(torque, i, wp.cross(ra, fb))
+    half = wp.float64(0.5) * wp.float64(diss)
+    wp.atomic_add(dissipated, i, half)
+    wp.atomic_add(dissipated, j, half)
+
+
+def make_contact_law(
+    E_star: float,
+    G_star: float,
+    damping: float,
+    friction: float,
+    r_min: float,
+    r_max: float,
+    clamp_tension: bool,
+) -> ContactLaw:
+    """Fill a :class:`ContactLaw` struct (host)."""
+    law = ContactLaw()
+    law.E_star = float(E_star)
+    law.G_star = float(G_star)
+    law.damping = float(damping)
+    law.friction = float(friction)
+    law.r_min = float(r_min)
+    law.r_max = float(r_max)
+    law.clamp_tension = 1 if clamp_tension else 0
+    return law
+
+
+def launch_pair_forces(model, state, pairs, contacts, law: ContactLaw, dt: float) -> None:
+    """Apply the contact law to every touching pair, adding forces and torques to ``state.f``/``state.t``."""
+    wp.launch(
+        pair_forces,
+        dim=pairs.capacity,
+        inputs=[
+            pairs.pair_i,
+            pairs.pair_j,
+            pairs.pair_count,
+            contacts.status,
+            contacts.normal,
+            contacts.overlap,
+            contacts.point_a,
+            contacts.point_b,
+            contacts.radii,
+            state.x,
+            state.v,
+            state.w,
+            model.mass,
+            model.equivalent_radius,
+            law,
+            float(dt),
+            contacts.hist_xi,
+            contacts.hist_es,
+        ],
+        outputs=[state.f, state.t, state.dissipated, contacts.normal_force, contacts.elastic_energy],
+        device=model.device,
+    )

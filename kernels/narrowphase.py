@@ -1,0 +1,397 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Narrow phase: superquadric-superquadric contact geometry by the deepest-point method (MFiX SuperDEM's
+definition, Gao et al. 2022), one thread per candidate pair.
+
+For a pair (A, B):
+
+* ``p_A`` is the point of A's surface deepest inside B: it minimises B's gauge ``N_B`` over ``N_A = 1``;
+  ``p_B`` is the point of B's surface deepest inside A. The pair touches when ``N_B(p_A) < 1``.
+* normal ``n = normalize(n_A(p_A) - n_B(p_B))`` (from A to B; the two outward normals are anti-parallel at the
+  solution, and averaging makes the result exactly antisymmetric under A <-> B);
+* overlap ``delta = (p_A - p_B) . n``. MFiX takes ``|p_A - p_B|``; the two agree to first order, and the
+  projection is insensitive to where on two nearly flat, nearly parallel faces the points land (an
+  indeterminacy of face-face contacts of blocky particles).
+* curvature radii ``1/|K|`` of each surface at its own point (the contact law clamps and combines them).
+
+Each constrained minimisation is solved by Newton's method on the surface of A itself: the surface is a level set
+of a degree-one homogeneous gauge, so ``y -> y / N_A(y)`` (A's body frame) is an exact retraction onto it. A step
+solves the 2x2 tangent-plane system of the Lagrangian Hessian ``P (Hess f + lambda H_A) P`` with
+``lambda = -grad f . g_A / |g_A|^2`` (this is the 4x4 KKT Newton step in (point, multiplier), reduced to the
+tangent plane), regularised to be positive definite, capped to a trust radius and globalised by an Armijo
+backtracking line search on the objective ``f = N_B`` itself. Converged when the sine of the angle between the
+two gradients is below ``tol``.
+
+Start: the better (lower ``N_B``) of the pair's stored solution (warm start, in A's body frame, carried across
+pair-list rebuilds) and the centre-line point. Fallback, for new contacts whose first solve fails and for failed
+warm starts: a homotopy that morphs both bodies from their volume-equivalent spheres (solved in closed form) to
+their real shapes in ``stages`` steps, Newton at each. A pair that still fails is flagged, counted, and uses its
+best iterate; outputs are never NaN (a non-finite iterate is replaced by the centre-line point).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import warp as wp
+
+from sqwarp.kernels.broadphase import obb_overlap
+from sqwarp.kernels.superquadric import mean_curvature, shape_funcs
+
+STATUS_NONE = 0
+STATUS_CONTACT = 1
+FLAG_FALLBACK = 1
+FLAG_FAILED = 2
+
+# Counters in the ``stats`` array (int32): failures after fallback, fallbacks run, and contacts.
+STAT_FAILURES = 0
+STAT_FALLBACKS = 1
+STAT_CONTACTS = 2
+
+
+@dataclass(frozen=True)
+class NarrowphaseSettings:
+    """Iteration limits and tolerances of the deepest-point solver."""
+
+    max_iter: int = 30
+    """Newton iterations for the direct (warm or centre-line) solve."""
+    tol: float = 2.0e-5
+    """Convergence: sine of the angle between grad N_B and -grad N_A (float32 floor is about 1e-6)."""
+    tol_stall: float = 1.0e-3
+    """Accepted when the line search can no longer decrease f (float32 resolution) and the sine is below this
+    (0.06 degrees of normal error)."""
+    stages: int = 8
+    """Homotopy stages of the fallback."""
+    stage_iter: int = 12
+    """Newton iterations per intermediate homotopy stage (the final stage gets ``max_iter``)."""
+
+
+@wp.func
+def _tangent_basis(nu: wp.vec3):
+    e = wp.vec3(0.0, 0.0, 1.0)
+    if wp.abs(nu[2]) > 0.8:
+        e = wp.vec3(1.0, 0.0, 0.0)
+    t1 = wp.normalize(wp.cross(nu, e))
+    t2 = wp.cross(nu, t1)
+    return t1, t2
+
+
+@wp.func
+def _finite3(v: wp.vec3) -> int:
+    s = v[0] + v[1] + v[2]
+    if wp.isfinite(s):
+        return 1
+    return 0
+
+
+def _make_solver(fa, fb):
+    """Newton-on-the-surface solver for one pair of function sets (A's and B's exponent classes)."""
+
+    @wp.func
+    def solve(
+        y0: wp.vec3,
+        abcA: wp.vec3,
+        mnA: wp.vec2,
+        abcB: wp.vec3,
+        mnB: wp.vec2,
+        M: wp.mat33,
+        t: wp.vec3,
+        max_iter: int,
+        tol: float,
+        tol_stall: float,
+    ):
+        """Minimise f(y) = N_B(M y + t) over N_A(y) = 1 (A's body frame). Returns (y, converged, iterations,
+        f(y))."""
+        Mt = wp.transpose(M)
+        y = y0 / fa.gauge(y0, abcA, mnA)
+        fy = fb.gauge(M * y + t, abcB, mnB)
+        amin = wp.min(abcA[0], wp.min(abcA[1], abcA[2]))
+        trust = 0.5 * amin
+        conv = int(0)
+        it = int(0)
+        done = int(0)
+        while done == 0:
+            NA, gA, HA = fa.gauge_hess(y, abcA, mnA)
+            NB, gB, HB = fb.gauge_hess(M * y + t, abcB, mnB)
+            gf = Mt * gB
+            gA2 = wp.dot(gA, gA)
+            nu = gA / wp.sqrt(gA2)
+            t1, t2 = _tangent_basis(nu)
+            r1 = wp.dot(t1, gf)
+            r2 = wp.dot(t2, gf)
+            rn = wp.sqrt(r1 * r1 + r2 * r2)
+            gfn = wp.length(gf)
+            if rn <= tol * gfn and wp.dot(gf, gA) < 0.0:
+                conv = 1
+                done = 1
+            elif it >= max_iter:
+                done = 1
+            else:
+                lam = -wp.dot(gf, gA) / gA2
+                L = Mt * HB * M + HA * lam
+                h11 = wp.dot(t1, L * t1)
+                h12 = wp.dot(t1, L * t2)
+                h22 = wp.dot(t2, L * t2)
+                # smallest eigenvalue of the 2x2 tangent Hessian; shift it to a positive floor so the step is a
+                # descent direction (Levenberg-style), also where the problem is locally non-convex
+                tr = h11 + h22
+                det = h11 * h22 - h12 * h12
+                disc = wp.sqrt(wp.max(0.25 * tr * tr - det, 0.0))
+                lmin = 0.5 * tr - disc
+                floor = 1.0e-3 * (wp.abs(h11) + wp.abs(h22)) + 1.0e-6 * gfn / amin
+                mu = float(0.0)
+                if lmin < floor:
+                    mu = floor - lmin
+                a11 = h11 + mu
+                a22 = h22 + mu
+                dd = a11 * a22 - h12 * h12
+                s1 = -(a22 * r1 - h12 * r2) / dd
+                s2 = -(a11 * r2 - h12 * r1) / dd
+                sn = wp.sqrt(s1 * s1 + s2 * s2)
+                if sn > trust:
+                    s1 = s1 * trust / sn
+                    s2 = s2 * trust / sn
+                slope = r1 * s1 + r2 * s2
+                alpha = float(1.0)
+                accepted = int(0)
+                k = int(0)
+                yt = y
+                ft = fy
+                # Armijo backtracking on f itself; the 8 eps |f| allowance absorbs float32 noise in f near the
+                # optimum, where the predicted decrease falls below the resolution of f
+                while k < 12 and accepted == 0:
+                    yt = y + (t1 * s1 + t2 * s2) * alpha
+                    yt = yt / fa.gauge(yt, abcA, mnA)
+                    ft = fb.gauge(M * yt + t, abcB, mnB)
+                    if ft <= fy + 1.0e-4 * alpha * slope + 1.0e-6 * wp.abs(fy):
+                        accepted = 1
+                    else:
+                        alpha = alpha * 0.5
+                    k = k + 1
+                if accepted == 1 and _finite3(yt) == 1:
+                    y = yt
+                    fy = ft
+                    it = it + 1
+                else:
+                    # no decrease possible at float32 resolution: accept a nearly stationary point
+                    if rn <= tol_stall * gfn and wp.dot(gf, gA) < 0.0:
+                        conv = 1
+                    done = 1
+        return y, conv, it, fy
+
+    return solve
+
+
+@wp.func
+def _lerp_shape(abc: wp.vec3, mn: wp.vec2, r: float, s: float):
+    return wp.vec3(r, r, r) + (abc - wp.vec3(r, r, r)) * s, wp.vec2(2.0, 2.0) + (mn - wp.vec2(2.0, 2.0)) * s
+
+
+def _make_deepest(spec, general, settings: NarrowphaseSettings):
+    solve_spec = _make_solver(spec, spec)
+    solve_gen = _make_solver(general, general)
+    MAX_IT = int(settings.max_iter)
+    STAGES = int(settings.stages)
+    STAGE_IT = int(settings.stage_iter)
+    TOL = float(settings.tol)
+    TOL_STALL = float(settings.tol_stall)
+
+    @wp.func
+    def deepest(
+        yw: wp.vec3,
+        wflag: int,
+        abcA: wp.vec3,
+        mnA: wp.vec2,
+        rA: float,
+        abcB: wp.vec3,
+        mnB: wp.vec2,
+        rB: float,
+        M: wp.mat33,
+        t: wp.vec3,
+    ):
+        """Deepest point of A in B in A's body frame. Returns (y, converged, iterations, N_B(y), fallback)."""
+        c = -(wp.transpose(M) * t)  # B's centre in A's body frame
+        y0 = c / spec.gauge(c, abcA, mnA)
+        if wflag != 0:
+            # warm start if it is deeper than the centre-line point (MFiX keeps the better of the two guesses)
+            yw1 = yw / spec.gauge(yw, abcA, mnA)
+            if spec.gauge(M * yw1 + t, abcB, mnB) < spec.gauge(M * y0 + t, abcB, mnB):
+                y0 = yw1
+        y, conv, it, fy = solve_spec(y0, abcA, mnA, abcB, mnB, M, t, MAX_IT, TOL, TOL_STALL)
+        fb = int(0)
+        if conv == 0:
+            # homotopy from the volume-equivalent spheres, whose deepest point is on the centre line
+            fb = 1
+            yh = wp.normalize(c) * rA
+            k = int(0)
+            while k < STAGES:  # a dynamic loop: unrolling would inline the solver once per stage
+                s = float(k + 1) / float(STAGES)
+                abcA_k, mnA_k = _lerp_shape(abcA, mnA, rA, s)
+                abcB_k, mnB_k = _lerp_shape(abcB, mnB, rB, s)
+                nit = STAGE_IT
+                if k == STAGES - 1:
+                    nit = MAX_IT
+                yh, ck, itk, fk = solve_gen(yh, abcA_k, mnA_k, abcB_k, mnB_k, M, t, nit, TOL, TOL_STALL)
+                it = it + itk
+                conv = ck
+                k = k + 1
+            fyh = general.gauge(M * yh + t, abcB, mnB)
+            if conv == 1 or fyh < fy:
+                y = yh
+                fy = fyh
+        if _finite3(y) == 0 or not wp.isfinite(fy):
+            y = y0
+            fy = spec.gauge(M * y + t, abcB, mnB)
+            conv = 0
+        return y, conv, it, fy, fb
+
+    return deepest
+
+
+_KERNELS: dict = {}
+
+
+def make_narrowphase_kernel(
+    exponents: tuple[float, float] | None, settings: NarrowphaseSettings | None = None
+):
+    """Kernel for one exponent class (``None``: mixed exponents read per particle). Cached per (class,
+    settings)."""
+    settings = settings or NarrowphaseSettings()
+    key = (exponents, settings)
+    if key in _KERNELS:
+        return _KERNELS[key]
+    spec = shape_funcs(exponents)
+    general = shape_funcs(None)
+    deepest = _make_deepest(spec, general, settings)
+
+    @wp.kernel(enable_backward=False)
+    def narrowphase(
+        pair_i: wp.array(dtype=wp.int32),
+        pair_j: wp.array(dtype=wp.int32),
+        pair_count: wp.array(dtype=wp.int32),
+        x: wp.array(dtype=wp.vec3),
+        q: wp.array(dtype=wp.quat),
+        semi_axes: wp.array(dtype=wp.vec3),
+        exponents_: wp.array(dtype=wp.vec2),
+        bounding_radius: wp.array(dtype=float),
+        equivalent_radius: wp.array(dtype=float),
+        warm_a: wp.array(dtype=wp.vec3),
+        warm_b: wp.array(dtype=wp.vec3),
+        warm_flag: wp.array(dtype=wp.int32),
+        # outputs
+        status: wp.array(dtype=wp.int32),
+        normal: wp.array(dtype=wp.vec3),
+        overlap: wp.array(dtype=float),
+        point_a: wp.array(dtype=wp.vec3),
+        point_b: wp.array(dtype=wp.vec3),
+        radii: wp.array(dtype=wp.vec2),
+        iterations: wp.array(dtype=wp.int32),
+        flags: wp.array(dtype=wp.int32),
+        stats: wp.array(dtype=wp.int32),
+    ):
+        p = wp.tid()
+        if p >= wp.min(pair_count[0], pair_i.shape[0]):
+            return
+        i = pair_i[p]
+        j = pair_j[p]
+        xa = x[i]
+        xb = x[j]
+        d = xb - xa
+        status[p] = STATUS_NONE
+        overlap[p] = 0.0
+        iterations[p] = 0
+        flags[p] = 0
+        if wp.length(d) >= bounding_radius[i] + bounding_radius[j]:
+            return
+        qa = q[i]
+        qb = q[j]
+        abcA = semi_axes[i]
+        abcB = semi_axes[j]
+        if obb_overlap(xa, qa, abcA, xb, qb, abcB) == 0:
+            return
+        mnA = exponents_[i]
+        mnB = exponents_[j]
+        RA = wp.quat_to_matrix(qa)
+        RB = wp.quat_to_matrix(qb)
+        # A's body frame -> B's body frame: z = M y + t
+        M = wp.transpose(RB) * RA
+        t = -(wp.transpose(RB) * d)
+        wf = warm_flag[p]
+        ya, ca, ita, fa_, fba = deepest(
+            warm_a[p], wf, abcA, mnA, equivalent_radius[i], abcB, mnB, equivalent_radius[j], M, t
+        )
+        # B's body frame -> A's body frame
+        M2 = wp.transpose(M)
+        t2 = wp.transpose(RA) * d
+        yb, cb, itb, fb_, fbb = deepest(
+            warm_b[p], wf, abcB, mnB, equivalent_radius[j], abcA, mnA, equivalent_radius[i], M2, t2
+        )
+        warm_a[p] = ya
+        warm_b[p] = yb
+        conv = ca * cb
+        warm_flag[p] = conv
+        NA, gA, HA = spec.gauge_hess(ya, abcA, mnA)
+        NB, gB, HB = spec.gauge_hess(yb, abcB, mnB)
+        na = RA * wp.normalize(gA)
+        nb = RB * wp.normalize(gB)
+        n = wp.normalize(na - nb)
+        pa = xa + RA * ya
+        pb = xb + RB * yb
+        delta = wp.dot(pa - pb, n)
+        fl = int(0)
+        if fba + fbb > 0:
+            fl = FLAG_FALLBACK
+            wp.atomic_add(stats, STAT_FALLBACKS, 1)
+        if conv == 0:
+            fl = fl | FLAG_FAILED
+            wp.atomic_add(stats, STAT_FAILURES, 1)
+        flags[p] = fl
+        iterations[p] = ita + itb
+        normal[p] = n
+        point_a[p] = pa
+        point_b[p] = pb
+        ka = wp.abs(mean_curvature(gA, HA))
+        kb = wp.abs(mean_curvature(gB, HB))
+        radii[p] = wp.vec2(1.0 / wp.max(ka, 1.0e-30), 1.0 / wp.max(kb, 1.0e-30))
+        if fa_ < 1.0 and delta > 0.0:
+            status[p] = STATUS_CONTACT
+            overlap[p] = delta
+        else:
+            overlap[p] = wp.min(delta, 0.0)
+
+    _KERNELS[key] = narrowphase
+    return narrowphase
+
+
+def launch_narrowphase(kernel, model, state, pairs, contacts) -> None:
+    """Run the narrow phase over all slots of ``pairs`` (a ``PairList``), writing ``contacts`` (a
+    ``ContactData``). No allocation, no host synchronisation."""
+    wp.launch(
+        kernel,
+        dim=pairs.capacity,
+        inputs=[
+            pairs.pair_i,
+            pairs.pair_j,
+            pairs.pair_count,
+            state.x,
+            state.q,
+            model.semi_axes,
+            model.exponents,
+            model.bounding_radius,
+            model.equivalent_radius,
+            contacts.warm_a,
+            contacts.warm_b,
+            contacts.warm_flag,
+        ],
+        outputs=[
+            contacts.status,
+            contacts.normal,
+            contacts.overlap,
+            contacts.point_a,
+            contacts.point_b,
+            contacts.radii,
+            contacts.iterations,
+            contacts.flags,
+            contacts.stats,
+        ],
+        device=model.device,
+    )

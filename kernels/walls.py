@@ -1,0 +1,203 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Plane walls: analytic superquadric-plane contact through the support point, the Hertz-Mindlin law of
+``contact_force.py`` with the wall's constants, and prescribed wall motion.
+
+A wall is a plane through ``point`` with unit ``normal`` pointing into the domain. A particle's deepest point is
+its support point along ``-normal`` (closed form, ``superquadric.support``); the overlap is that point's depth
+below the plane. The wall has infinite mass and curvature radius, so ``m* = m`` and ``R*`` is the particle's
+clamped curvature radius at the support point (MFiX's convention). An optional lower edge
+``(p - point) . edge_dir >= edge_min`` (at the contact point) bounds the plane, which makes a liftable gate.
+Walls move by ``velocity`` [m/s]; an inactive wall (``active = 0``) exerts nothing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from sqwarp.kernels.contact_force import ContactLaw, clamp_radius, hertz_mindlin
+from sqwarp.kernels.superquadric import mean_curvature, shape_funcs
+
+_KERNELS: dict = {}
+
+
+def make_wall_kernel(exponents: tuple[float, float] | None):
+    """Particle-wall force kernel for one exponent class (cached)."""
+    if exponents in _KERNELS:
+        return _KERNELS[exponents]
+    sf = shape_funcs(exponents)
+
+    @wp.kernel(enable_backward=False)
+    def wall_forces(
+        x: wp.array(dtype=wp.vec3),
+        q: wp.array(dtype=wp.quat),
+        v: wp.array(dtype=wp.vec3),
+        w: wp.array(dtype=wp.vec3),
+        semi_axes: wp.array(dtype=wp.vec3),
+        exponents_: wp.array(dtype=wp.vec2),
+        bounding_radius: wp.array(dtype=float),
+        equivalent_radius: wp.array(dtype=float),
+        mass: wp.array(dtype=float),
+        wall_point: wp.array(dtype=wp.vec3),
+        wall_normal: wp.array(dtype=wp.vec3),
+        wall_velocity: wp.array(dtype=wp.vec3),
+        wall_edge_dir: wp.array(dtype=wp.vec3),
+        wall_edge_min: wp.array(dtype=float),
+        wall_active: wp.array(dtype=wp.int32),
+        law: ContactLaw,
+        dt: float,
+        hist_xi: wp.array(dtype=wp.vec3),
+        hist_es: wp.array(dtype=float),
+        # outputs
+        f: wp.array(dtype=wp.vec3),
+        torque: wp.array(dtype=wp.vec3),
+        dissipated: wp.array(dtype=wp.float64),
+        wall_contact: wp.array(dtype=wp.int32),
+        wall_normal_force: wp.array(dtype=float),
+        wall_elastic: wp.array(dtype=float),
+    ):
+        i = wp.tid()
+        nw = wall_point.shape[0]
+        xi_ = x[i]
+        rb = bounding_radius[i]
+        fsum = wp.vec3(0.0)
+        tsum = wp.vec3(0.0)
+        dsum = float(0.0)
+        for k in range(nw):
+            h = i * nw + k
+            nrm = wall_normal[k]
+            P = wall_point[k]
+            touching = int(0)
+            if wall_active[k] != 0 and wp.dot(xi_ - P, nrm) < rb:
+                R = wp.quat_to_matrix(q[i])
+                abc = semi_axes[i]
+                mn = exponents_[i]
+                sb = sf.support(wp.transpose(R) * (-nrm), abc, mn)
+                s = xi_ + R * sb
+                delta = -wp.dot(s - P, nrm)
+                c = s + nrm * (0.5 * delta)
+                if delta > 0.0 and wp.dot(c - P, wall_edge_dir[k]) >= wall_edge_min[k]:
+                    touching = 1
+                    NN, g, H = sf.gauge_hess(sb, abc, mn)
+                    kc = wp.abs(mean_curvature(g, H))
+                    r_star = clamp_radius(1.0 / wp.max(kc, 1.0e-30), equivalent_radius[i], law)
+                    r = c - xi_
+                    vc = v[i] + wp.cross(w[i], r) - wall_velocity[k]
+                    vn = wp.dot(vc, nrm)
+                    vt = vc - nrm * vn
+                    fn, ft, hx, es, diss, el = hertz_mindlin(
+                        delta, vn, vt, nrm, hist_xi[h], hist_es[h], r_star, mass[i], dt, law
+                    )
+                    hist_xi[h] = hx
+                    hist_es[h] = es
+                    fc = nrm * fn + ft
+                    fsum = fsum + fc
+                    tsum = tsum + wp.cross(r, fc)
+                    dsum = dsum + diss
+                    wall_normal_force[h] = fn
+                    wall_elastic[h] = el
+            if touching == 0:
+                hist_xi[h] = wp.vec3(0.0)
+                hist_es[h] = 0.0
+                wall_normal_force[h] = 0.0
+                wall_elastic[h] = 0.0
+            wall_contact[h] = touching
+        if nw > 0:
+            wp.atomic_add(f, i, fsum)
+            wp.atomic_add(torque, i, tsum)
+            wp.atomic_add(dissipated, i, wp.float64(dsum))
+
+    _KERNELS[exponents] = wall_forces
+    return wall_forces
+
+
+@wp.kernel(enable_backward=False)
+def move_walls(
+    wall_velocity: wp.array(dtype=wp.vec3),
+    dt: float,
+    # outputs
+    wall_point: wp.array(dtype=wp.vec3),
+):
+    k = wp.tid()
+    wall_point[k] = wall_point[k] + wall_velocity[k] * dt
+
+
+class WallArrays:
+    """Device arrays of W plane walls and the per-(particle, wall) contact history (N * W entries)."""
+
+    def __init__(self, walls, particle_count: int, device: str) -> None:
+        self.device = device
+        self.count = len(walls)
+        W = max(self.count, 1)
+
+        def vec(name, default=(0.0, 0.0, 0.0)):
+            a = np.array([getattr(wl, name) for wl in walls] or [default], np.float32).reshape(-1, 3)
+            return wp.array(a, dtype=wp.vec3, device=device)
+
+        normals = np.array([wl.normal for wl in walls] or [(0.0, 0.0, 1.0)], np.float64).reshape(-1, 3)
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        self.point = vec("point")
+        self.normal = wp.array(normals.astype(np.float32), dtype=wp.vec3, device=device)
+        self.velocity = vec("velocity")
+        self.edge_dir = vec("edge_dir")
+        self.edge_min = wp.array(
+            np.array([wl.edge_min for wl in walls] or [-1.0], np.float32), dtype=float, device=device
+        )
+        self.active = wp.array(
+            np.array([1 if wl.active else 0 for wl in walls] or [0], np.int32), dtype=wp.int32, device=device
+        )
+        n = particle_count * W
+        self.hist_xi = wp.zeros(n, dtype=wp.vec3, device=device)
+        self.hist_es = wp.zeros(n, dtype=float, device=device)
+        self.contact = wp.zeros(n, dtype=wp.int32, device=device)
+        self.normal_force = wp.zeros(n, dtype=float, device=device)
+        self.elastic = wp.zeros(n, dtype=float, device=device)
+        # a model without walls launches over a zero-length view so the kernel loop does nothing
+        if self.count == 0:
+            self.point = self.point[:0]
+
+
+def launch_wall_forces(kernel, model, state, walls: WallArrays, law: ContactLaw, dt: float) -> None:
+    """Add the wall contact forces and torques of every particle to ``state.f``/``state.t``."""
+    if walls.count == 0 or model.particle_count == 0:
+        return
+    wp.launch(
+        kernel,
+        dim=model.particle_count,
+        inputs=[
+            state.x,
+            state.q,
+            state.v,
+            state.w,
+            model.semi_axes,
+            model.exponents,
+            model.bounding_radius,
+            model.equivalent_radius,
+            model.mass,
+            walls.point,
+            walls.normal,
+            walls.velocity,
+            walls.edge_dir,
+            walls.edge_min,
+            walls.active,
+            law,
+            float(dt),
+            walls.hist_xi,
+            walls.hist_es,
+        ],
+        outputs=[state.f, state.t, state.dissipated, walls.contact, walls.normal_force, walls.elastic],
+        device=model.device,
+    )
+
+
+def launch_move_walls(walls: WallArrays, dt: float) -> None:
+    """Advance every wall by its velocity over ``dt``."""
+    if walls.count == 0:
+        return
+    wp.launch(
+        move_walls,
+        dim=walls.count,
+        inputs=[walls.velocity, float(dt)],
+        outputs=[walls.point],
+        device=walls.device,
+    )

@@ -1,0 +1,245 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Host side of the broad phase: :class:`PairList`, a fixed-capacity Verlet pair list with a skin.
+
+Protocol (JAX-MD neighbour list, DEM-Engine history mapping):
+
+* ``check_displacement(x)`` every step (or every few), then ``build(...)`` when ``need_rebuild[0] == 1``,
+  e.g. inside ``wp.capture_if(pairs.need_rebuild, ...)``. Neither reads anything back to the host, and all
+  arrays are allocated once and never replaced (except by :meth:`PairList.grow`), so both are safe to
+  capture in a graph.
+* After each build ``remap[p]`` is the slot pair ``p`` had in the previous list (-1 for a new pair);
+  :func:`gather_pair_data` moves per-pair history (tangential springs, warm starts) owned by the caller.
+* Every K steps the host calls :meth:`PairList.overflowed`. The overflow word is sticky (the largest pair
+  count that did not fit since the last :meth:`grow` / :meth:`clear_overflow`), so an overflowing build in
+  the middle of a block is not hidden by a later one that fits. On overflow the caller rolls the block
+  back (including :meth:`PairList.persistent_arrays`, so the list stays consistent with rolled-back
+  per-pair data), calls :meth:`PairList.grow`, re-sizes its per-pair arrays (:meth:`PairList.resized`),
+  rebuilds and re-captures its graphs (grow replaces the arrays a graph refers to).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from sqwarp.kernels import broadphase as bp
+from sqwarp.kernels.broadphase import gather_pair_data
+
+
+class PairList:
+    """Fixed-capacity list of unordered particle pairs ``(i, j)``, ``i < j``, with
+    ``|x_i - x_j| < r_i + r_j + skin`` at the last build (``r`` = bounding radius).
+
+    Pairs are stored row-major (increasing ``i``, then increasing ``j``); the list is deterministic and the
+    same on every device.
+
+    Args:
+        particle_count: Number of particles N.
+        capacity: Number of pair slots.
+        skin: Verlet skin [m]; the list stays complete while no particle moves more than ``skin / 2``.
+        device: Warp device.
+    """
+
+    def __init__(self, particle_count: int, capacity: int, skin: float, device: str | wp.Device) -> None:
+        if particle_count < 0 or capacity < 1:
+            raise ValueError(f"need particle_count >= 0 and capacity >= 1, got {particle_count}, {capacity}")
+        if not skin >= 0.0:
+            raise ValueError(f"skin must be >= 0, got {skin}")
+        self.device = wp.get_device(device)
+        self.particle_count = int(particle_count)
+        """Number of particles N."""
+        self.skin = float(skin)
+        """Verlet skin [m]."""
+        self.capacity = int(capacity)
+        """Number of pair slots."""
+        n = self.particle_count
+        d = self.device
+        self.grid = wp.HashGrid(*(bp.grid_dims(n),) * 3, device=d)
+        """Hash grid over the particle centres, rebuilt by every :meth:`build`."""
+        self.grid.reserve(max(n, 1))
+        self.counts = wp.zeros(n, dtype=wp.int32, device=d)
+        """Pairs per row i (j > i) at the last build, int32, shape (N,)."""
+        self.row_start = wp.zeros(n, dtype=wp.int32, device=d)
+        """First slot of row i (exclusive scan of ``counts``), int32, shape (N,)."""
+        self.x_ref = wp.zeros(n, dtype=wp.vec3, device=d)
+        """Particle centres at the last build [m], vec3, shape (N,)."""
+        self.pair_count = wp.zeros(1, dtype=wp.int32, device=d)
+        """Number of pairs found by the last build (may exceed ``capacity``), int32, shape (1,)."""
+        self.valid_count = wp.zeros(1, dtype=wp.int32, device=d)
+        """Number of stored pairs, ``min(pair_count, capacity)``, int32, shape (1,)."""
+        self.overflow = wp.zeros(1, dtype=wp.int32, device=d)
+        """Sticky: 0, or the largest ``pair_count > capacity`` since the last grow/clear, int32, (1,)."""
+        self.need_rebuild = wp.ones(1, dtype=wp.int32, device=d)
+        """1 if the last displacement check found a move beyond ``skin / 2`` (starts at 1), int32, (1,)."""
+        self.rebuild_count = wp.zeros(1, dtype=wp.int32, device=d)
+        """Number of builds so far, counted on the device (so also inside graphs), int32, shape (1,)."""
+        self._alloc_pairs(self.capacity)
+
+    # -- allocation ---------------------------------------------------------------------------------------
+
+    def _alloc_pairs(self, capacity: int) -> None:
+        n, d = self.particle_count, self.device
+        self.pair_i = wp.zeros(capacity, dtype=wp.int32, device=d)
+        """First particle of each pair, int32, shape (capacity,)."""
+        self.pair_j = wp.zeros(capacity, dtype=wp.int32, device=d)
+        """Second particle of each pair (> pair_i), int32, shape (capacity,)."""
+        self.remap = wp.full(capacity, -1, dtype=wp.int32, device=d)
+        """Slot of each pair in the previous build's list, -1 if new, int32, shape (capacity,)."""
+        # Previous build, copied (not swapped) at the start of each build: a Python-side swap would be
+        # baked into a captured graph, and consumers' graphs refer to ``pair_i``/``pair_j`` directly.
+        self._old_pair_j = wp.zeros(capacity, dtype=wp.int32, device=d)
+        self._old_row_start = wp.zeros(n, dtype=wp.int32, device=d)
+        self._old_counts = wp.zeros(n, dtype=wp.int32, device=d)
+        self._old_valid_count = wp.zeros(1, dtype=wp.int32, device=d)
+
+    # -- device work (launch only, capturable) -------------------------------------------------------------
+
+    def build(self, x: wp.array, bounding_radius: wp.array, r_max: float) -> None:
+        """Rebuilds the list at positions ``x`` and computes ``remap`` against the previous list.
+
+        Launch-only (no host synchronisation, no allocation), so it may be captured in a graph or a
+        conditional node. ``r_max`` is a Python scalar and is baked into a capture: pass a bound that holds
+        for the whole run.
+
+        Args:
+            x: Particle centres [m], vec3, shape (N,).
+            bounding_radius: Bounding-sphere radii [m], float32, shape (N,) (``model.bounding_radius``).
+            r_max: Upper bound of ``bounding_radius`` [m].
+        """
+        n = self.particle_count
+        if x.shape[0] != n or bounding_radius.shape[0] != n:
+            raise ValueError(f"expected {n} particles, got x {x.shape} and radius {bounding_radius.shape}")
+        if n == 0:
+            return
+        wp.copy(self._old_pair_j, self.pair_j)
+        wp.copy(self._old_row_start, self.row_start)
+        wp.copy(self._old_counts, self.counts)
+        wp.copy(self._old_valid_count, self.valid_count)
+        # Cell width >= the largest query radius r_i + r_max + skin: every query visits at most 3^3 cells.
+        self.grid.build(x, 2.0 * float(r_max) + self.skin)
+        bp.launch_count_pairs(self.grid, x, bounding_radius, r_max, self.skin, self.counts)
+        wp.utils.array_scan(self.counts, self.row_start, inclusive=False)
+        bp.launch_finalize_count(
+            self.row_start,
+            self.counts,
+            self.capacity,
+            self.pair_count,
+            self.valid_count,
+            self.overflow,
+            self.rebuild_count,
+        )
+        bp.launch_fill_pairs(
+            self.grid,
+            x,
+            bounding_radius,
+            r_max,
+            self.skin,
+            self.row_start,
+            self.counts,
+            self.pair_i,
+            self.pair_j,
+        )
+        bp.launch_remap_pairs(
+            self.pair_i,
+            self.pair_j,
+            self.valid_count,
+            self._old_pair_j,
+            self._old_row_start,
+            self._old_counts,
+            self._old_valid_count,
+            self.remap,
+        )
+        wp.copy(self.x_ref, x)
+
+    def check_displacement(self, x: wp.array) -> None:
+        """Sets ``need_rebuild[0]`` to 1 if some particle moved more than ``skin / 2`` since the last build,
+        else to 0. Launch-only.
+
+        Args:
+            x: Particle centres [m], vec3, shape (N,).
+        """
+        self.need_rebuild.zero_()
+        if self.particle_count:
+            bp.launch_check_displacement(x, self.x_ref, 0.5 * self.skin, self.need_rebuild)
+
+    def persistent_arrays(self) -> list[wp.array]:
+        """The device arrays that define the current list, for a caller that snapshots them at the start of
+        a block of steps and copies them back on rollback (then the next :meth:`build` remaps against the
+        restored list, consistent with per-pair data rolled back alongside). The overflow word, the build
+        counter and ``need_rebuild`` are deliberately not included. Replaced by :meth:`grow`."""
+        return [
+            self.pair_i,
+            self.pair_j,
+            self.row_start,
+            self.counts,
+            self.pair_count,
+            self.valid_count,
+            self.x_ref,
+        ]
+
+    # -- host checks and maintenance ------------------------------------------------------------------------
+
+    def overflowed(self) -> bool:
+        """True if a build since the last :meth:`grow` / :meth:`clear_overflow` found more pairs than
+        ``capacity`` (pairs were dropped). Reads back from the device."""
+        return bool(self.overflow.numpy()[0] > 0)
+
+    def needs_rebuild(self) -> bool:
+        """Host read of ``need_rebuild[0]`` (set by :meth:`check_displacement`)."""
+        return bool(self.need_rebuild.numpy()[0] != 0)
+
+    def clear_overflow(self) -> None:
+        """Resets the sticky overflow word."""
+        self.overflow.zero_()
+
+    def grow(self, min_capacity: int | None = None) -> None:
+        """Reallocates the pair arrays with capacity ``max(ceil(1.25 * n), min_capacity, capacity)``, ``n``
+        the largest pair count seen (overflow word or last count); never shrinks.
+
+        Keeps the current and previous lists (so a following :meth:`build` remaps against the current list)
+        and clears the overflow word. Host-side and allocating: not capturable, and
+        graphs holding the old arrays must be re-captured; per-pair arrays of the caller need
+        :meth:`resized`. The caller rebuilds afterwards.
+
+        Args:
+            min_capacity: Lower bound of the new capacity.
+        """
+        seen = max(int(self.overflow.numpy()[0]), int(self.pair_count.numpy()[0]))
+        new_capacity = max(int(math.ceil(1.25 * seen)), int(min_capacity or 0), self.capacity)
+        if new_capacity != self.capacity:
+            old = {
+                "pair_i": self.pair_i,
+                "pair_j": self.pair_j,
+                "remap": self.remap,
+                "_old_pair_j": self._old_pair_j,
+            }
+            # Row arrays and counts do not depend on the capacity; keep them as they are.
+            keep = {k: getattr(self, k) for k in ("_old_row_start", "_old_counts", "_old_valid_count")}
+            self._alloc_pairs(new_capacity)
+            for k, a in old.items():
+                wp.copy(getattr(self, k), a, count=a.shape[0])
+            for k, a in keep.items():
+                setattr(self, k, a)
+            # valid_count and _old_valid_count keep their values: they count what
+            # was stored under the old capacity, which is exactly what the copied arrays hold.
+            self.capacity = new_capacity
+        self.overflow.zero_()
+
+    def resized(self, data: wp.array) -> wp.array:
+        """Returns per-pair ``data`` re-allocated to the current capacity, the old slots copied (for the
+        caller's history arrays after :meth:`grow`)."""
+        if data.shape[0] == self.capacity:
+            return data
+        out = wp.zeros(self.capacity, dtype=data.dtype, device=data.device)
+        wp.copy(out, data, count=min(data.shape[0], self.capacity))
+        return out
+
+    def pairs_numpy(self) -> np.ndarray:
+        """Stored pairs as an int32 array of shape (K, 2), K = ``min(pair_count, capacity)`` (host copy)."""
+        k = int(self.valid_count.numpy()[0])
+        return np.stack([self.pair_i.numpy()[:k], self.pair_j.numpy()[:k]], axis=1)
+
+
+__all__ = ["PairList", "gather_pair_data"]

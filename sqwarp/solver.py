@@ -1,0 +1,282 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The time stepper: one DEM step as a list of physics stages, and a run loop that replays blocks of steps as a
+CUDA graph and checks them on the host between blocks.
+
+Per step (``Solver.step``):
+
+1. pair list: rebuild (hash grid, count, scan, fill, carry the per-pair history over) only when some particle
+   moved more than half the skin since the last build (a device-side flag and ``wp.capture_if``, so no host
+   synchronisation inside a captured block);
+2. narrow phase: bounding-sphere and OBB filter, then deepest points by Newton (warm start, homotopy fallback);
+3. pair forces: Hertz-Mindlin with damping and friction history, atomic adds on both bodies;
+4. wall forces: plane walls through the support point; walls move by their prescribed velocity;
+5. integrate: translation and rotation, clear the force accumulators.
+
+Between blocks of ``check_interval`` steps (``Solver.simulate``) the host reads a few counters: a pair-list
+overflow (pairs were dropped) rolls the block back to its start, grows the list and runs it again, so no contact
+is ever missed; a non-finite state restores the block's start and raises :class:`SimulationError`; narrow-phase
+failures are counted (``diagnostics``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from sqwarp.contact_data import ContactData
+from sqwarp.contacts import PairList
+from sqwarp.kernels.broadphase import gather_pair_data
+from sqwarp.kernels.contact_force import ContactLaw, launch_pair_forces, make_contact_law
+from sqwarp.kernels.integrate import integrate_particles
+from sqwarp.kernels.narrowphase import NarrowphaseSettings, launch_narrowphase, make_narrowphase_kernel
+from sqwarp.kernels.walls import WallArrays, launch_move_walls, launch_wall_forces, make_wall_kernel
+from sqwarp.model import Model
+from sqwarp.state import State
+
+
+class SimulationError(RuntimeError):
+    """The state became non-finite; the solver restored the last good block start."""
+
+
+@dataclass
+class Diagnostics:
+    """Host-side counters accumulated over a run."""
+
+    steps: int = 0
+    blocks: int = 0
+    rollbacks: int = 0
+    """Blocks rerun after a pair-list overflow."""
+    pair_list_grows: int = 0
+    narrow_failures: int = 0
+    """Contacts whose narrow phase did not converge after the fallback (summed over steps)."""
+    narrow_fallbacks: int = 0
+    """Pair solves that needed the homotopy fallback (summed over steps)."""
+    history: list = field(default_factory=list)
+
+
+@wp.kernel(enable_backward=False)
+def _check_finite(
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    w: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.quat),
+    # outputs
+    bad: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    s = x[i][0] + x[i][1] + x[i][2] + v[i][0] + v[i][1] + v[i][2] + w[i][0] + w[i][1] + w[i][2]
+    s = s + q[i][0] + q[i][1] + q[i][2] + q[i][3]
+    if not wp.isfinite(s):
+        bad[0] = 1
+
+
+class Solver:
+    """Steps a :class:`Model` and a :class:`State` with a fixed time step.
+
+    Args:
+        model: the particles, material and walls.
+        dt: time step [s].
+        skin: pair-list skin [m]; default 0.1 x the smallest semi-axis... see code (a tenth of the largest
+            bounding radius).
+        capacity: initial pair-list capacity; default 8 per particle (grows on demand).
+        settings: narrow-phase iteration settings.
+        check_interval: steps per block between host checks (and per captured CUDA graph).
+        use_graph: capture blocks as CUDA graphs (CUDA devices only; default True there).
+    """
+
+    def __init__(
+        self,
+        model: Model,
+        dt: float,
+        *,
+        skin: float | None = None,
+        capacity: int | None = None,
+        settings: NarrowphaseSettings | None = None,
+        check_interval: int = 50,
+        use_graph: bool | None = None,
+    ) -> None:
+        if not (dt > 0.0 and math.isfinite(dt)):
+            raise ValueError(f"dt must be a positive finite time step [s], got {dt}")
+        self.model = model
+        self.dt = float(dt)
+        self.device = model.device
+        n = model.particle_count
+        self.r_max = model.max_bounding_radius
+        self.skin = float(skin) if skin is not None else 0.2 * self.r_max
+        cap = int(capacity) if capacity is not None else max(64, 8 * n)
+        self.pairs = PairList(n, cap, self.skin, self.device)
+        self.contacts = ContactData(cap, self.device)
+        self.walls = WallArrays(model.walls, n, self.device)
+        self.settings = settings or NarrowphaseSettings()
+        self.check_interval = int(check_interval)
+        is_cuda = wp.get_device(self.device).is_cuda
+        self.use_graph = is_cuda if use_graph is None else (bool(use_graph) and is_cuda)
+        self._narrow = make_narrowphase_kernel(model.exponent_class, self.settings)
+        self._wall_kernel = make_wall_kernel(model.exponent_class)
+        self._bad = wp.zeros(1, dtype=wp.int32, device=self.device)
+        self._graph = None
+        self._graph_state = None
+        self._built = False
+        self.diagnostics = Diagnostics()
+        self.update_material()
+
+    # ----------------------------------------------------------------------------------------------------- setup
+    def update_material(self) -> None:
+        """Re-read ``model.material`` and ``model.lock_rotation`` (e.g. between deposition stages). Invalidates a
+        captured graph (the contact constants are baked into it)."""
+        mat = self.model.material
+        eff = mat.effective()
+        self.law_pp: ContactLaw = make_contact_law(
+            eff["E_star"],
+            eff["G_star"],
+            eff["damping"],
+            mat.friction,
+            mat.curvature_radius_min,
+            mat.curvature_radius_max,
+            mat.clamp_tension,
+        )
+        self.law_pw: ContactLaw = make_contact_law(
+            eff["E_star_wall"],
+            eff["G_star_wall"],
+            eff["damping_wall"],
+            mat.wall_friction,
+            mat.curvature_radius_min,
+            mat.curvature_radius_max,
+            mat.clamp_tension,
+        )
+        self._graph = None
+
+    def set_wall_active(self, index: int, active: bool) -> None:
+        """Switch a wall on or off (host side, between blocks): the gate is removed this way."""
+        a = self.walls.active.numpy()
+        a[index] = 1 if active else 0
+        self.walls.active.assign(a)
+        self.model.walls[index].active = bool(active)
+
+    def set_wall_velocity(self, index: int, velocity) -> None:
+        """Prescribe a wall's velocity [m/s] from now on (host side, between blocks)."""
+        v = self.walls.velocity.numpy()
+        v[index] = np.asarray(velocity, np.float32)
+        self.walls.velocity.assign(v)
+        self.model.walls[index].velocity = tuple(float(c) for c in velocity)
+
+    # ------------------------------------------------------------------------------------------------- the step
+    def rebuild_pairs(self, state: State) -> None:
+        """Rebuild the pair list and carry each surviving pair's warm start and tangential history over."""
+        self.contacts.save_persistent()
+        self.pairs.build(state.x, self.model.bounding_radius, self.r_max)
+        for name, old in self.contacts.old.items():
+            gather_pair_data(self.pairs, old, getattr(self.contacts, name))
+
+    def step(self, state: State) -> None:
+        """Advance ``state`` by one time step ``dt`` (launches only; capturable)."""
+        model, dt = self.model, self.dt
+        self.pairs.check_displacement(state.x)
+        wp.capture_if(self.pairs.need_rebuild, on_true=lambda: self.rebuild_pairs(state))
+        launch_narrowphase(self._narrow, model, state, self.pairs, self.contacts)
+        launch_pair_forces(model, state, self.pairs, self.contacts, self.law_pp, dt)
+        launch_wall_forces(self._wall_kernel, model, state, self.walls, self.law_pw, dt)
+        launch_move_walls(self.walls, dt)
+        integrate_particles(model, state, dt)
+
+    # ------------------------------------------------------------------------------------------------- run loop
+    def _persistent_arrays(self, state: State) -> list[wp.array]:
+        p, c, w = self.pairs, self.contacts, self.walls
+        arrs = [state.x, state.q, state.v, state.w, state.f, state.t, state.dissipated]
+        arrs += [c.warm_a, c.warm_b, c.warm_flag, c.hist_xi, c.hist_es]
+        arrs += [w.point, w.hist_xi, w.hist_es]
+        arrs += p.persistent_arrays()
+        return arrs
+
+    def _snapshot(self, state: State) -> tuple[list[wp.array], list[wp.array]]:
+        # block-start copies for rollback; buffers are allocated once per (state, capacity)
+        arrs = self._persistent_arrays(state)
+        key = (id(state), self.pairs.capacity)
+        if getattr(self, "_snap_key", None) != key:
+            self._snap = [wp.empty_like(a) for a in arrs]
+            self._snap_key = key
+        for a, s in zip(arrs, self._snap):
+            wp.copy(s, a)
+        return arrs, self._snap
+
+    def _run_block(self, state: State, steps: int) -> None:
+        if self.use_graph and steps == self.check_interval:
+            if self._graph is None or self._graph_state is not state:
+                with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:
+                    for _ in range(steps):
+                        self.step(state)
+                self._graph = cap.graph
+                self._graph_state = state
+            wp.capture_launch(self._graph)
+        else:
+            for _ in range(steps):
+                self.step(state)
+
+    def _ensure_built(self, state: State) -> None:
+        if not self._built:
+            self.rebuild_pairs(state)
+            self._built = True
+            if self.pairs.overflowed():
+                self._grow()
+                self.rebuild_pairs(state)
+
+    def _grow(self) -> None:
+        count = int(self.pairs.pair_count.numpy()[0])
+        new_cap = max(int(1.25 * count) + 16, int(1.25 * self.pairs.capacity))
+        self.pairs.grow(new_cap)
+        self.contacts.grow(self.pairs.capacity)
+        self.diagnostics.pair_list_grows += 1
+        self._graph = None
+
+    def simulate(self, state: State, steps: int) -> None:
+        """Advance ``state`` by ``steps`` steps in blocks of ``check_interval``, checking between blocks.
+
+        Raises:
+            SimulationError: the state became NaN/Inf; ``state`` holds the start of the failing block.
+        """
+        self._ensure_built(state)
+        done = 0
+        while done < steps:
+            k = min(self.check_interval, steps - done)
+            arrs, snap = self._snapshot(state)
+            stats0 = self.contacts.stats.numpy().copy()
+            self._run_block(state, k)
+            self._bad.zero_()
+            wp.launch(
+                _check_finite,
+                dim=state.particle_count,
+                inputs=[state.x, state.v, state.w, state.q],
+                outputs=[self._bad],
+                device=self.device,
+            )
+            bad = int(self._bad.numpy()[0])
+            if self.pairs.overflowed() and not bad:
+                # pairs were dropped during the block: restore its start, grow, and run it again
+                for a, s in zip(arrs, snap):
+                    wp.copy(a, s)
+                self.contacts.stats.assign(stats0)
+                self.diagnostics.rollbacks += 1
+                self._grow()
+                self.rebuild_pairs(state)
+                continue
+            if bad:
+                for a, s in zip(arrs, snap):
+                    wp.copy(a, s)
+                raise SimulationError(
+                    f"non-finite particle state within steps {self.diagnostics.steps}..{self.diagnostics.steps + k} "
+                    f"(t = {state.time:.6g} s); the state at the start of that block was restored"
+                )
+            stats = self.contacts.stats.numpy()
+            self.diagnostics.narrow_failures += int(stats[0] - stats0[0])
+            self.diagnostics.narrow_fallbacks += int(stats[1] - stats0[1])
+            # pre-emptive growth keeps overflows (and their reruns) rare
+            if int(self.pairs.pair_count.numpy()[0]) > 0.9 * self.pairs.capacity:
+                self._grow()
+                self.rebuild_pairs(state)
+            done += k
+            state.time += k * self.dt
+            self.diagnostics.steps += k
+            self.diagnostics.blocks += 1

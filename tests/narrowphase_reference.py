@@ -1,0 +1,648 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Independent float64 numpy reference ("oracle") for superquadric-superquadric contact geometry.
+
+Deepest-point definition (body frame of a particle with semi-axes ``(a, b, c)`` [m] and exponents ``(m, n)``):
+
+    S(x) = ((|x|/a)^m + (|y|/b)^m)^(n/m) + (|z|/c)^n,    gauge N(x) = S(x)^(1/n)   (N = 1 on the surface)
+
+For particles A and B, ``p_A`` is the point of A's surface that minimises ``N_B`` (the point of A deepest inside
+B), ``p_B`` the point of B's surface that minimises ``N_A``. The pair is in contact iff ``N_B(p_A) < 1``. With
+``n_A``, ``n_B`` the outward unit normals at ``p_A``, ``p_B``, the contact normal is
+``n = normalize(n_A - n_B)`` (from A towards B) and the overlap is ``delta = (p_A - p_B) . n`` [m].
+
+The Warp narrow phase solves the stationarity (Lagrange) conditions of this problem by Newton iterations. This
+module deliberately does *not*: it finds the minimiser by
+
+1. dense sampling of A's surface: a ``g x g`` grid on each face of the unit cube, scaled by ``(a, b, c)`` and
+   projected radially onto the surface, ``y -> y / N_A(y)`` (exact, since N is positively homogeneous of
+   degree one). Unlike the signed-power (eta, omega) parametrisation (``surface_points``), whose samples crowd
+   at the edges and leave the faces nearly empty for large exponents (for n = 8, |z| = c/2 already at
+   eta = 0.06 rad), this grid covers faces, edges and corners of every class with spacing <= 2 max(a,b,c)/g;
+2. a pattern (compass) search around the best sample: a 5 x 5 grid of offsets ``h (i t1 + j t2)``,
+   ``i, j in -2..2``, in the tangent plane of A at the current point, each projected radially onto the
+   surface (a parametrisation-free search on the surface itself). The best node becomes the new centre;
+   the step halves when it is interior (|i|, |j| <= 1) and doubles (capped) when it is on the rim, so the
+   search both walks and zooms. It stops at ``h = 1e-6 max(a,b,c)``;
+3. a polish by two quadratic-interpolation steps: a quadratic model of the objective is fitted to a 3 x 3
+   stencil of *values* (spacing ``3e-6 max(a,b,c)``) in the same tangent coordinates and its minimiser is
+   taken when it does not raise the objective. Comparisons of values alone resolve the minimiser only to
+   ~sqrt(eps) ~ 1e-8 (the objective is quadratic there); the fitted model resolves it to ~1e-10 relative,
+   limited by the O(h^2) truncation and eps/h round-off of the stencil.
+
+The minimum over a convex body of the convex function N_B is unique when B's centre lies outside A, but
+N_B restricted to A's *surface* can also have local minima on A's far side; these have much larger values
+than the near-side minimum, so the global sampling stage selects the right basin.
+
+Accuracy (smooth cases, float64): positions ~1e-10 relative to the particle size, normals ~1e-10, overlaps
+~1e-12 (the overlap is stationary in the tangential position error). Flat face-to-face contacts of blocky
+particles have an almost constant objective over the face, so the point there is ill-determined, but the
+overlap and normal are not (errors of order (position error)^(m-1)).
+
+Arrays are batched over K pairs: positions ``(K, 3)``, quaternions ``(K, 4)`` in (x, y, z, w) order,
+body-to-world; ``abc`` ``(K, 3)`` or ``(3,)``, ``mn`` ``(K, 2)`` or ``(2,)``; everything float64.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# Floor of the power sums: keeps u^(k<0) finite at axis points, where the factor multiplying it is zero.
+_TINY = 1.0e-300
+# Default number of samples per cube face edge for the global stage (6 g^2 samples); see module docstring.
+DEFAULT_GRID = 16
+# Pattern-search stop step and polish stencil spacing, in units of max(a, b, c).
+_H_MIN = 1.0e-6
+_H_FIT = 3.0e-5
+# Pairs per chunk of the global sampling stage (bounds memory at ~chunk * 6 g^2 doubles per array).
+_GLOBAL_CHUNK_POINTS = 65536
+_BATCH_CHUNK = 2048
+
+_EPS = np.finfo(np.float64).eps
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Elementary powers, chosen per batch: repeated products / square roots where the exponent is a small integer
+# (or a power of two for roots) uniform over the batch, np.power otherwise. Exponents of one shape class are
+# uniform, so tests hit the fast paths.
+
+
+def _uniform(e: np.ndarray) -> float | None:
+    e = np.asarray(e, dtype=np.float64)
+    e0 = float(e.flat[0])
+    return e0 if np.all(e == e0) else None
+
+
+def _ipow(x: np.ndarray, k: int) -> np.ndarray:
+    if k == 0:
+        return np.ones_like(x)
+    result = None
+    base = x
+    while k:
+        if k & 1:
+            result = base if result is None else result * base
+        k >>= 1
+        if k:
+            base = base * base
+    return result
+
+
+def _pow(x: np.ndarray, e: np.ndarray | float) -> np.ndarray:
+    """``x^e`` for ``x >= 0``."""
+    e0 = _uniform(e)
+    if e0 is not None:
+        k = round(e0)
+        if k == e0 and 0 <= k <= 16:
+            return _ipow(x, k)
+        if e0 == 0.5:
+            return np.sqrt(x)
+        return np.power(x, e0)
+    return np.power(x, e)
+
+
+def _root(s: np.ndarray, n: np.ndarray | float) -> np.ndarray:
+    """``s^(1/n)`` for ``s >= 0``."""
+    n0 = _uniform(n)
+    if n0 is not None:
+        k = round(n0)
+        if k == n0 and k >= 1 and (k & (k - 1)) == 0:
+            r = s
+            while k > 1:
+                r = np.sqrt(r)
+                k >>= 1
+            return r
+        if n0 == 3.0:
+            return np.cbrt(s)
+        return np.power(s, 1.0 / n0)
+    return np.power(s, 1.0 / n)
+
+
+class _Shape:
+    """Gauge of one or a batch of superquadrics, component-wise. ``a, b, c, m, n`` broadcast against the point
+    component arrays (e.g. ``(K, 1)`` against ``(K, P)``)."""
+
+    def __init__(self, a, b, c, m, n):
+        self.a, self.b, self.c = a, b, c
+        self.m, self.n = m, n
+        self.equal = bool(np.all(m == n))
+        self.ratio = n / m  # exponent of the (x, y) power sum
+
+    def S(self, x, y, z):
+        X, Y, Z = np.abs(x) / self.a, np.abs(y) / self.b, np.abs(z) / self.c
+        if self.equal:
+            return _pow(X, self.n) + _pow(Y, self.n) + _pow(Z, self.n)
+        return _pow(_pow(X, self.m) + _pow(Y, self.m), self.ratio) + _pow(Z, self.n)
+
+    def N(self, x, y, z):
+        return _root(self.S(x, y, z), self.n)
+
+    def grad(self, x, y, z):
+        """Analytic gradient of N: ``grad N = (N / S) (u^(n/m-1) X^(m-1) sgn(x)/a, ..., Z^(n-1) sgn(z)/c)``,
+        ``u = X^m + Y^m`` (from ``grad N = N/(n S) grad S``)."""
+        X, Y, Z = np.abs(x) / self.a, np.abs(y) / self.b, np.abs(z) / self.c
+        if self.equal:
+            Xm1, Ym1, Zn1 = _pow(X, self.n - 1.0), _pow(Y, self.n - 1.0), _pow(Z, self.n - 1.0)
+            S = Xm1 * X + Ym1 * Y + Zn1 * Z
+            fxy = 1.0
+        else:
+            Xm1, Ym1, Zn1 = _pow(X, self.m - 1.0), _pow(Y, self.m - 1.0), _pow(Z, self.n - 1.0)
+            u = np.maximum(Xm1 * X + Ym1 * Y, _TINY)
+            fxy = _pow(u, self.ratio - 1.0)
+            S = fxy * u + Zn1 * Z
+        S = np.maximum(S, _TINY)
+        w = _root(S, self.n) / S
+        gx = w * fxy * Xm1 * np.sign(x) / self.a
+        gy = w * fxy * Ym1 * np.sign(y) / self.b
+        gz = w * Zn1 * np.sign(z) / self.c
+        return gx, gy, gz
+
+
+def _shape_for_points(p: np.ndarray, abc, mn) -> _Shape:
+    lead = p.shape[:-1]
+    abc = np.broadcast_to(np.asarray(abc, dtype=np.float64), lead + (3,))
+    mn = np.broadcast_to(np.asarray(mn, dtype=np.float64), lead + (2,))
+    return _Shape(abc[..., 0], abc[..., 1], abc[..., 2], mn[..., 0], mn[..., 1])
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Public geometry helpers
+
+
+def gauge(p_body: np.ndarray, abc: np.ndarray, mn: np.ndarray) -> np.ndarray:
+    """Gauge ``N(p) = S(p)^(1/n)`` of a superquadric (< 1 inside, 1 on the surface, degree-1 homogeneous).
+
+    Args:
+        p_body: points in the body frame [m], shape ``(..., 3)``, float64.
+        abc: semi-axes ``(a, b, c)`` [m], shape broadcastable to ``(..., 3)``.
+        mn: exponents ``(m, n)``, shape broadcastable to ``(..., 2)``.
+
+    Returns:
+        ``N`` [-], shape ``(...)``, float64.
+    """
+    p = np.asarray(p_body, dtype=np.float64)
+    return _shape_for_points(p, abc, mn).N(p[..., 0], p[..., 1], p[..., 2])
+
+
+def gauge_grad(p_body: np.ndarray, abc: np.ndarray, mn: np.ndarray) -> np.ndarray:
+    """Analytic gradient of the gauge in the body frame [1/m], shape ``(..., 3)``, float64 (arguments as for
+    ``gauge``). On the surface it is the outward normal scaled by ``1 / (p . normal)`` (Euler's relation
+    ``p . grad N = N``)."""
+    p = np.asarray(p_body, dtype=np.float64)
+    g = _shape_for_points(p, abc, mn).grad(p[..., 0], p[..., 1], p[..., 2])
+    return np.stack(g, axis=-1)
+
+
+def rotation_matrix(q: np.ndarray) -> np.ndarray:
+    """Body-to-world rotation matrices of quaternions ``q = (x, y, z, w)`` (normalised here), shape
+    ``(..., 4)`` -> ``(..., 3, 3)``, float64."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1.0 - 2.0 * (y * y + z * z)
+    R[..., 0, 1] = 2.0 * (x * y - z * w)
+    R[..., 0, 2] = 2.0 * (x * z + y * w)
+    R[..., 1, 0] = 2.0 * (x * y + z * w)
+    R[..., 1, 1] = 1.0 - 2.0 * (x * x + z * z)
+    R[..., 1, 2] = 2.0 * (y * z - x * w)
+    R[..., 2, 0] = 2.0 * (x * z - y * w)
+    R[..., 2, 1] = 2.0 * (y * z + x * w)
+    R[..., 2, 2] = 1.0 - 2.0 * (x * x + y * y)
+    return R
+
+
+def surface_points(abc: np.ndarray, mn: np.ndarray, eta: np.ndarray, omega: np.ndarray) -> np.ndarray:
+    """Signed-power parametrisation of the surface (body frame) [m], shape ``broadcast(eta, omega) + (3,)``.
+
+    ``x = a sp(cos eta, 2/n) sp(cos omega, 2/m)``, ``y = b sp(cos eta, 2/n) sp(sin omega, 2/m)``,
+    ``z = c sp(sin eta, 2/n)`` with ``sp(t, e) = sgn(t) |t|^e``; ``eta`` in [-pi/2, pi/2], ``omega`` in
+    [-pi, pi). ``abc`` ``(..., 3)`` and ``mn`` ``(..., 2)`` broadcast against ``eta`` and ``omega``.
+    """
+    abc = np.asarray(abc, dtype=np.float64)
+    mn = np.asarray(mn, dtype=np.float64)
+    eta = np.asarray(eta, dtype=np.float64)
+    omega = np.asarray(omega, dtype=np.float64)
+    m, n = mn[..., 0], mn[..., 1]
+
+    def sp(t, e):
+        return np.sign(t) * np.abs(t) ** e
+
+    ce = sp(np.cos(eta), 2.0 / n)
+    x = abc[..., 0] * ce * sp(np.cos(omega), 2.0 / m)
+    y = abc[..., 1] * ce * sp(np.sin(omega), 2.0 / m)
+    z = abc[..., 2] * sp(np.sin(eta), 2.0 / n) * np.ones_like(ce)
+    return np.stack(np.broadcast_arrays(x, y, z), axis=-1)
+
+
+def random_quaternions(rng: np.random.Generator, K: int) -> np.ndarray:
+    """``K`` uniformly distributed unit quaternions (Shoemake's method), (x, y, z, w), shape ``(K, 4)``."""
+    u1, u2, u3 = rng.random((3, K))
+    s1, s2 = np.sqrt(1.0 - u1), np.sqrt(u1)
+    return np.stack(
+        [s1 * np.sin(2 * np.pi * u2), s1 * np.cos(2 * np.pi * u2), s2 * np.sin(2 * np.pi * u3), s2 * np.cos(2 * np.pi * u3)],
+        axis=-1,
+    )
+
+
+def from_aspect(aspect: float, blockiness: float, d_eq: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Semi-axes and exponents of the superquadric ``a = b``, ``c = aspect * a``, ``m = n = blockiness`` whose
+    volume equals that of a sphere of diameter ``d_eq`` [m]: ``a = (pi d^3 / (48 A k(B)))^(1/3)`` with
+    ``k(B) = Gamma(1 + 1/B)^3 / Gamma(1 + 3/B)`` (volume ``8 a b c k(B)``). Returns ``abc (3,)``, ``mn (2,)``."""
+    k = math.gamma(1.0 + 1.0 / blockiness) ** 3 / math.gamma(1.0 + 3.0 / blockiness)
+    a = (math.pi * d_eq**3 / (48.0 * aspect * k)) ** (1.0 / 3.0)
+    return np.array([a, a, aspect * a]), np.array([float(blockiness), float(blockiness)])
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Deepest point
+
+
+@dataclass(frozen=True)
+class Body:
+    """A batch of K posed superquadrics: centres ``x`` ``(K, 3)`` [m], quaternions ``q`` ``(K, 4)`` (x, y, z, w,
+    body-to-world), semi-axes ``abc`` ``(K, 3)`` [m], exponents ``mn`` ``(K, 2)``; float64."""
+
+    x: np.ndarray
+    q: np.ndarray
+    abc: np.ndarray
+    mn: np.ndarray
+
+    @staticmethod
+    def make(x, q, abc, mn) -> Body:
+        """Broadcast and convert the arguments to a ``Body`` of float64 ``(K, .)`` arrays."""
+        x = np.atleast_2d(np.asarray(x, dtype=np.float64))
+        q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+        K = max(x.shape[0], q.shape[0], np.atleast_2d(abc).shape[0], np.atleast_2d(mn).shape[0])
+        return Body(
+            np.ascontiguousarray(np.broadcast_to(x, (K, 3))),
+            np.ascontiguousarray(np.broadcast_to(q, (K, 4))),
+            np.ascontiguousarray(np.broadcast_to(np.asarray(abc, dtype=np.float64), (K, 3))),
+            np.ascontiguousarray(np.broadcast_to(np.asarray(mn, dtype=np.float64), (K, 2))),
+        )
+
+    def take(self, sl) -> Body:
+        return Body(self.x[sl], self.q[sl], self.abc[sl], self.mn[sl])
+
+
+_CUBE_CACHE: dict[int, np.ndarray] = {}
+
+
+def _cube_grid(g: int) -> np.ndarray:
+    """Cell centres of a ``g x g`` grid on each face of the cube [-1, 1]^3, shape ``(6 g^2, 3)``."""
+    if g not in _CUBE_CACHE:
+        s = (np.arange(g) + 0.5) * (2.0 / g) - 1.0
+        u, v = (arr.ravel() for arr in np.meshgrid(s, s, indexing="ij"))
+        one = np.ones_like(u)
+        faces = []
+        for axis in range(3):
+            for sign in (-1.0, 1.0):
+                f = np.empty((u.size, 3))
+                f[:, axis] = sign * one
+                f[:, (axis + 1) % 3] = u
+                f[:, (axis + 2) % 3] = v
+                faces.append(f)
+        _CUBE_CACHE[g] = np.concatenate(faces)
+    return _CUBE_CACHE[g]
+
+
+class _Problem:
+    """min over A's surface of S_B, A's body frame. Holds the batch's shapes and the A-to-B-body transform."""
+
+    def __init__(self, A: Body, B: Body):
+        col = np.s_[:, None]
+        self.sA = _Shape(A.abc[:, 0][col], A.abc[:, 1][col], A.abc[:, 2][col], A.mn[:, 0][col], A.mn[:, 1][col])
+        self.sB = _Shape(B.abc[:, 0][col], B.abc[:, 1][col], B.abc[:, 2][col], B.mn[:, 0][col], B.mn[:, 1][col])
+        RA, RB = rotation_matrix(A.q), rotation_matrix(B.q)
+        self.RA = RA
+        M = np.einsum("kji,kjl->kil", RB, RA)  # R_B^T R_A
+        o = np.einsum("kji,kj->ki", RB, A.x - B.x)  # R_B^T (x_A - x_B)
+        self.M = [[M[:, i, j][col] for j in range(3)] for i in range(3)]
+        self.o = [o[:, i][col] for i in range(3)]
+        self.L = A.abc.max(axis=1)
+
+    def project(self, x, y, z):
+        """Radial projection onto A's surface (exact: N_A is degree-1 homogeneous)."""
+        N = self.sA.N(x, y, z)
+        return x / N, y / N, z / N
+
+    def objective(self, x, y, z):
+        M, o = self.M, self.o
+        zx = M[0][0] * x + M[0][1] * y + M[0][2] * z + o[0]
+        zy = M[1][0] * x + M[1][1] * y + M[1][2] * z + o[1]
+        zz = M[2][0] * x + M[2][1] * y + M[2][2] * z + o[2]
+        return self.sB.S(zx, zy, zz)
+
+    def take(self, idx) -> _Problem:
+        new = object.__new__(_Problem)
+        sa, sb = self.sA, self.sB
+        new.sA = _Shape(sa.a[idx], sa.b[idx], sa.c[idx], sa.m[idx], sa.n[idx])
+        new.sB = _Shape(sb.a[idx], sb.b[idx], sb.c[idx], sb.m[idx], sb.n[idx])
+        new.RA = self.RA[idx]
+        new.M = [[self.M[i][j][idx] for j in range(3)] for i in range(3)]
+        new.o = [self.o[i][idx] for i in range(3)]
+        new.L = self.L[idx]
+        return new
+
+
+def _tangent_frame(prob: _Problem, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Orthonormal tangent vectors of A's surface at body-frame points ``p`` ``(K, 3)``."""
+    g = np.stack(prob.sA.grad(p[:, 0:1], p[:, 1:2], p[:, 2:3]), axis=-1)[:, 0, :]
+    nrm = g / np.linalg.norm(g, axis=1, keepdims=True)
+    # Helper axis least aligned with the normal, so the cross product is well conditioned.
+    e = np.zeros_like(nrm)
+    e[np.arange(len(nrm)), np.argmin(np.abs(nrm), axis=1)] = 1.0
+    t1 = np.cross(nrm, e)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(nrm, t1)
+    return t1, t2
+
+
+def _evaluate_offsets(prob, p, t1, t2, h, oi, oj):
+    """Project ``p + h (oi t1 + oj t2)`` onto A's surface and evaluate the objective; returns points
+    ``(3 arrays (K, P))`` and values ``(K, P)``."""
+    hi = h[:, None] * oi[None, :]
+    hj = h[:, None] * oj[None, :]
+    x = p[:, 0:1] + hi * t1[:, 0:1] + hj * t2[:, 0:1]
+    y = p[:, 1:2] + hi * t1[:, 1:2] + hj * t2[:, 1:2]
+    z = p[:, 2:3] + hi * t1[:, 2:3] + hj * t2[:, 2:3]
+    x, y, z = prob.project(x, y, z)
+    return (x, y, z), prob.objective(x, y, z)
+
+
+_PI, _PJ = (arr.ravel().astype(np.float64) for arr in np.meshgrid(np.arange(-2, 3), np.arange(-2, 3), indexing="ij"))
+_PINTERIOR = (np.abs(_PI) <= 1) & (np.abs(_PJ) <= 1)
+# Polish stencil: centre, (+-1, 0), (+-2, 0), (0, +-1), (0, +-2), then the diagonals (1,1), (1,-1), (-1,1), (-1,-1).
+_QI = np.array([0, 1, -1, 2, -2, 0, 0, 0, 0, 1, 1, -1, -1], dtype=np.float64)
+_QJ = np.array([0, 0, 0, 0, 0, 1, -1, 2, -2, 1, -1, 1, -1], dtype=np.float64)
+
+
+def _global_stage(prob: _Problem, grid: int) -> tuple[np.ndarray, np.ndarray]:
+    U = _cube_grid(grid)
+    K = len(prob.L)
+    chunk = max(1, _GLOBAL_CHUNK_POINTS // len(U))
+    p = np.empty((K, 3))
+    f = np.empty(K)
+    for s in range(0, K, chunk):
+        sl = np.s_[s : s + chunk]
+        sub = prob.take(sl)
+        x, y, z = sub.project(sub.sA.a * U[None, :, 0], sub.sA.b * U[None, :, 1], sub.sA.c * U[None, :, 2])
+        val = sub.objective(x, y, z)
+        k = np.argmin(val, axis=1)
+        r = np.arange(len(k))
+        p[sl] = np.stack([x[r, k], y[r, k], z[r, k]], axis=1)
+        f[sl] = val[r, k]
+    return p, f
+
+
+def _pattern_search(prob, p, f, h, max_rounds):
+    """Compass search on the surface (see module docstring); vectorised, finished pairs drop out."""
+    h_min = _H_MIN * prob.L
+    h_max = 4.0 * h
+    active = np.arange(len(p))
+    for _ in range(max_rounds):
+        if active.size == 0:
+            break
+        sub = prob.take(active)
+        pa = p[active]
+        t1, t2 = _tangent_frame(sub, pa)
+        (x, y, z), val = _evaluate_offsets(sub, pa, t1, t2, h[active], _PI, _PJ)
+        k = np.argmin(val, axis=1)
+        r = np.arange(len(k))
+        better = val[r, k] < f[active]  # the centre is node 12, but keep the stored value on exact ties
+        p[active[better]] = np.stack([x[r, k], y[r, k], z[r, k]], axis=1)[better]
+        f[active[better]] = val[r, k][better]
+        interior = _PINTERIOR[k] | ~better
+        ha = h[active]
+        ha = np.where(interior, 0.5 * ha, np.minimum(2.0 * ha, h_max[active]))
+        h[active] = ha
+        active = active[ha >= h_min[active]]
+    return p, f, h
+
+
+def _polish(prob, p, f, h, steps=2):
+    """Quadratic-model steps from a stencil of values (see module docstring): gradient by fourth-order central
+    differences (+-h, +-2h on each tangent axis; truncation O(h^4)), Hessian by second-order ones (it only
+    scales the step, so its O(h^2) error slows, but does not bias, the converged point)."""
+    hf = _H_FIT * prob.L
+    for _ in range(steps):
+        t1, t2 = _tangent_frame(prob, p)
+        _, v = _evaluate_offsets(prob, p, t1, t2, hf, _QI, _QJ)
+        f0 = v[:, 0]
+        sp1, sm1, sp2, sm2, tp1, tm1, tp2, tm2 = (v[:, i] for i in range(1, 9))
+        gs = (8.0 * (sp1 - sm1) - (sp2 - sm2)) / (12.0 * hf)
+        gt = (8.0 * (tp1 - tm1) - (tp2 - tm2)) / (12.0 * hf)
+        hss = (sp1 - 2.0 * f0 + sm1) / hf**2
+        htt = (tp1 - 2.0 * f0 + tm1) / hf**2
+        hst = (v[:, 9] - v[:, 10] - v[:, 11] + v[:, 12]) / (4.0 * hf**2)
+        det = hss * htt - hst * hst
+        ok = (hss > 0.0) & (det > 0.0)
+        det = np.where(ok, det, 1.0)
+        ds = -(htt * gs - hst * gt) / det
+        dt = -(hss * gt - hst * gs) / det
+        # The pattern search left the minimiser within ~2 h of p; a longer model step is not trusted.
+        ok &= np.hypot(ds, dt) <= 4.0 * np.maximum(h, hf)
+        ds, dt = np.where(ok, ds, 0.0), np.where(ok, dt, 0.0)
+        one = np.ones(1)
+        (x, y, z), fn = _evaluate_offsets(prob, p, ds[:, None] * t1, dt[:, None] * t2, np.ones(len(p)), one, one)
+        fn = fn[:, 0]
+        # Accept within round-off of the objective: below sqrt(eps) the model, not a value comparison, decides.
+        accept = ok & (fn <= f + 8.0 * _EPS * np.abs(f))
+        p[accept] = np.stack([x[:, 0], y[:, 0], z[:, 0]], axis=1)[accept]
+        f[accept] = fn[accept]
+    return p, f
+
+
+@dataclass(frozen=True)
+class DeepestPoint:
+    """Result of ``deepest_point``: ``p`` world point of A's surface [m] ``(K, 3)``, ``p_body`` the same in A's
+    body frame ``(K, 3)``, ``value`` = N_B(p) [-] ``(K,)``, ``normal`` A's outward unit normal at p (world)
+    ``(K, 3)``; float64."""
+
+    p: np.ndarray
+    p_body: np.ndarray
+    value: np.ndarray
+    normal: np.ndarray
+
+
+def deepest_point(
+    A: Body, B: Body, grid: int = DEFAULT_GRID, max_rounds: int = 80, polish_steps: int = 3
+) -> DeepestPoint:
+    """Point of A's surface deepest inside B (minimiser of the gauge N_B over A's surface), batched.
+
+    Args:
+        A: K posed particles whose surface is searched.
+        B: K posed particles whose gauge is minimised.
+        grid: samples per cube-face edge in the global stage (``6 grid^2`` samples).
+        max_rounds: cap on pattern-search rounds (convergence normally takes 20-30).
+        polish_steps: quadratic-interpolation polish steps.
+
+    Returns:
+        ``DeepestPoint`` with float64 arrays over the batch.
+    """
+    K = len(A.x)
+    p_body = np.empty((K, 3))
+    value = np.empty(K)
+    normal = np.empty((K, 3))
+    for s in range(0, K, _BATCH_CHUNK):
+        sl = np.s_[s : s + _BATCH_CHUNK]
+        prob = _Problem(A.take(sl), B.take(sl))
+        p, f = _global_stage(prob, grid)
+        h = 2.0 * prob.L / grid  # sample spacing bound on the surface (radial projection contracts)
+        p, f, h = _pattern_search(prob, p, f, h, max_rounds)
+        p, f = _polish(prob, p, f, np.maximum(h, _H_MIN * prob.L), polish_steps)
+        p_body[sl] = p
+        value[sl] = _root(f, prob.sB.n[:, 0])
+        g = np.stack(prob.sA.grad(p[:, 0:1], p[:, 1:2], p[:, 2:3]), axis=-1)[:, 0, :]
+        nb = g / np.linalg.norm(g, axis=1, keepdims=True)
+        normal[sl] = np.einsum("kij,kj->ki", prob.RA, nb)
+    RA = rotation_matrix(A.q)
+    p_world = np.einsum("kij,kj->ki", RA, p_body) + A.x
+    return DeepestPoint(p_world, p_body, value, normal)
+
+
+def contact_geometry(
+    xa: np.ndarray,
+    qa: np.ndarray,
+    abc_a: np.ndarray,
+    mn_a: np.ndarray,
+    xb: np.ndarray,
+    qb: np.ndarray,
+    abc_b: np.ndarray,
+    mn_b: np.ndarray,
+    grid: int = DEFAULT_GRID,
+) -> dict[str, np.ndarray]:
+    """Deepest-point contact geometry of K superquadric pairs (see module docstring).
+
+    Args:
+        xa, xb: centres [m], ``(K, 3)``.
+        qa, qb: unit quaternions (x, y, z, w), body-to-world, ``(K, 4)``.
+        abc_a, abc_b: semi-axes [m], ``(K, 3)`` or ``(3,)``.
+        mn_a, mn_b: exponents (m, n), ``(K, 2)`` or ``(2,)``.
+        grid: global-sampling grid per cube-face edge.
+
+    Returns:
+        dict of float64 arrays: ``p_a``, ``p_b`` ``(K, 3)`` deepest points [m]; ``n_a``, ``n_b`` ``(K, 3)``
+        outward unit normals there; ``normal`` ``(K, 3)`` = normalize(n_a - n_b), from A to B; ``overlap``
+        ``(K,)`` = (p_a - p_b) . normal [m], > 0 when overlapping; ``in_contact`` ``(K,)`` bool,
+        N_B(p_a) < 1; ``gauge_b_at_pa``, ``gauge_a_at_pb`` ``(K,)`` the minimised gauges.
+    """
+    A = Body.make(xa, qa, abc_a, mn_a)
+    B = Body.make(xb, qb, abc_b, mn_b)
+    if len(A.x) != len(B.x):
+        A = Body.make(np.broadcast_to(A.x, B.x.shape), A.q, A.abc, A.mn)
+        B = Body.make(np.broadcast_to(B.x, A.x.shape), B.q, B.abc, B.mn)
+    da = deepest_point(A, B, grid=grid)
+    db = deepest_point(B, A, grid=grid)
+    nrm = da.normal - db.normal
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    overlap = np.einsum("ki,ki->k", da.p - db.p, nrm)
+    return {
+        "p_a": da.p,
+        "p_b": db.p,
+        "n_a": da.normal,
+        "n_b": db.normal,
+        "normal": nrm,
+        "overlap": overlap,
+        "in_contact": da.value < 1.0,
+        "gauge_b_at_pa": da.value,
+        "gauge_a_at_pb": db.value,
+    }
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Random overlapping configurations
+
+
+def random_overlapping_pairs(
+    rng: np.random.Generator,
+    K: int,
+    abc_a: np.ndarray,
+    mn_a: np.ndarray,
+    abc_b: np.ndarray,
+    mn_b: np.ndarray,
+    overlap_range: tuple[float, float] = (0.005, 0.15),
+    return_info: bool = False,
+    tol: float = 1.0e-11,
+    max_iter: int = 60,
+    grid: int = DEFAULT_GRID,
+):
+    """Random overlapping pairs: uniform random orientations of A (at the origin) and B, a uniform random
+    direction ``u`` of B's centre, and the touching distance ``t_touch`` along ``u`` (where the oracle's
+    minimum of N_B over A's surface equals 1) found by a bracketing root finder (Illinois regula falsi, i.e.
+    bisection with secant steps; bracket [r_in_A + r_in_B, |abc_A| + |abc_B|] from the inscribed and bounding
+    spheres). B is then placed at ``(t_touch - s) u``, ``s = target * min semi-axis of both`` with ``target``
+    uniform in ``overlap_range``.
+
+    ``s`` is the approach along ``u``, not the overlap: tests must compare against the overlap the oracle
+    measures for the returned pose (``contact_geometry(...)["overlap"]``), which is ``~ s (u . normal)``.
+
+    Args:
+        rng: numpy random generator.
+        K: number of pairs.
+        abc_a, abc_b: semi-axes [m], ``(3,)`` or ``(K, 3)``.
+        mn_a, mn_b: exponents, ``(2,)`` or ``(K, 2)``.
+        overlap_range: range of ``target`` (approach in units of the smallest semi-axis).
+        return_info: also return a dict with ``u`` ``(K, 3)``, ``t_touch`` ``(K,)`` [m] and ``approach`` ``s``
+            ``(K,)`` [m].
+        tol: relative tolerance of ``t_touch`` (and absolute on N_B - 1).
+        max_iter: root-finder iteration cap.
+        grid: global-sampling grid of the oracle.
+
+    Returns:
+        ``xa (K, 3)``, ``qa (K, 4)``, ``xb (K, 3)``, ``qb (K, 4)`` float64 (and the info dict if asked).
+    """
+    abc_a = np.ascontiguousarray(np.broadcast_to(np.asarray(abc_a, dtype=np.float64), (K, 3)))
+    abc_b = np.ascontiguousarray(np.broadcast_to(np.asarray(abc_b, dtype=np.float64), (K, 3)))
+    mn_a = np.ascontiguousarray(np.broadcast_to(np.asarray(mn_a, dtype=np.float64), (K, 2)))
+    mn_b = np.ascontiguousarray(np.broadcast_to(np.asarray(mn_b, dtype=np.float64), (K, 2)))
+    qa = random_quaternions(rng, K)
+    qb = random_quaternions(rng, K)
+    u = rng.normal(size=(K, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    xa = np.zeros((K, 3))
+
+    def residual(idx, t):
+        A = Body(xa[idx], qa[idx], abc_a[idx], mn_a[idx])
+        B = Body(t[:, None] * u[idx], qb[idx], abc_b[idx], mn_b[idx])
+        return deepest_point(A, B, grid=grid).value - 1.0
+
+    all_idx = np.arange(K)
+    t_lo = abc_a.min(axis=1) + abc_b.min(axis=1)
+    t_hi = np.linalg.norm(abc_a, axis=1) + np.linalg.norm(abc_b, axis=1)
+    f_lo = residual(all_idx, t_lo)
+    for _ in range(8):  # inscribed spheres only touch at t_lo; move inwards until the residual is negative
+        bad = f_lo > 0.0
+        if not bad.any():
+            break
+        t_lo[bad] *= 0.9
+        f_lo[bad] = residual(all_idx[bad], t_lo[bad])
+    f_hi = residual(all_idx, t_hi)
+    if (f_lo > 0.0).any() or (f_hi <= 0.0).any():
+        raise RuntimeError("could not bracket the touching distance")
+    t = np.where(f_lo == 0.0, t_lo, t_hi)
+    side = np.zeros(K, dtype=np.int8)
+    active = all_idx[f_lo != 0.0]
+    for _ in range(max_iter):
+        if active.size == 0:
+            break
+        ta = (t_lo[active] * f_hi[active] - t_hi[active] * f_lo[active]) / (f_hi[active] - f_lo[active])
+        ta = np.clip(ta, t_lo[active], t_hi[active])
+        fa = residual(active, ta)
+        t[active] = ta
+        hi = fa > 0.0
+        ih, il = active[hi], active[~hi]
+        t_hi[ih], f_hi[ih] = ta[hi], fa[hi]
+        f_lo[ih[side[ih] == 1]] *= 0.5  # Illinois: halve the stale end's residual after repeated sides
+        side[ih] = 1
+        t_lo[il], f_lo[il] = ta[~hi], fa[~hi]
+        f_hi[il[side[il] == -1]] *= 0.5
+        side[il] = -1
+        done = (np.abs(fa) <= tol) | (t_hi[active] - t_lo[active] <= tol * ta)
+        active = active[~done]
+    s = rng.uniform(*overlap_range, size=K) * np.minimum(abc_a.min(axis=1), abc_b.min(axis=1))
+    xb = (t - s)[:, None] * u
+    if return_info:
+        return xa, qa, xb, qb, {"u": u, "t_touch": t, "approach": s}
+    return xa, qa, xb, qb

@@ -1,0 +1,505 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Broad phase (``kernels/broadphase.py``, ``sqwarp.contacts.PairList``) against float64 brute force.
+
+Pair criterion: ``|x_i - x_j| < r_i + r_j + skin``, decided on the device in float32. The reference is the exact
+O(N^2) test in float64 on the same float32 inputs. The two can disagree only for pairs whose distance lies within
+float32 round-off of the cut-off (relative error a few 1e-7), so every comparison treats pairs with
+``|d - cut| <= 1e-5 cut`` as "either way" (a band 30x wider than the round-off) and requires exact agreement for
+all others; the random configurations below have at most a handful of such pairs, usually none.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from sqwarp.contacts import PairList, gather_pair_data
+from sqwarp.kernels.broadphase import OBB_EPS, obb_overlap
+
+# Relative half-width of the band of borderline distances (see the module docstring).
+BAND = 1.0e-5
+
+
+# ---------------------------------------------------------------------------------------------- references
+
+
+def brute_force_pairs(x: np.ndarray, r: np.ndarray, skin: float) -> tuple[set, set]:
+    """float64 O(N^2) reference: (pairs clearly inside the cut-off, pairs inside cut-off + band)."""
+    x64 = x.astype(np.float64)
+    r64 = r.astype(np.float64)
+    d = np.linalg.norm(x64[:, None, :] - x64[None, :, :], axis=-1)
+    cut = r64[:, None] + r64[None, :] + skin
+    upper = np.triu(np.ones_like(d, dtype=bool), 1)
+    strict = np.nonzero(upper & (d < cut * (1.0 - BAND)))
+    loose = np.nonzero(upper & (d < cut * (1.0 + BAND)))
+    return set(zip(*(a.tolist() for a in strict))), set(zip(*(a.tolist() for a in loose)))
+
+
+def assert_pairs_match(pairs: np.ndarray, strict: set, loose: set) -> None:
+    got = set(map(tuple, pairs.tolist()))
+    assert len(got) == len(pairs), "duplicate pairs"
+    assert strict <= got, f"missing pairs: {sorted(strict - got)[:10]}"
+    assert got <= loose, f"spurious pairs: {sorted(got - loose)[:10]}"
+
+
+def assert_row_major(pairs: np.ndarray, n: int) -> None:
+    """Stored order: increasing i, then increasing j, and i < j."""
+    assert np.all(pairs[:, 0] < pairs[:, 1])
+    key = pairs[:, 0].astype(np.int64) * n + pairs[:, 1]
+    assert np.all(np.diff(key) > 0)
+
+
+def make_pack(rng: np.random.Generator, n: int, offset=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Dense jittered-lattice pack (spacing 1 m) of mixed particles: bounding radii from three populations
+    (0.3, 0.5 and 1.0 m, +-10 %), as for small spheres, elongated and large blocky superquadrics; ids shuffled
+    so that they are not spatially ordered. Float32, shifted by ``offset`` (negative coordinates)."""
+    k = int(np.ceil(n ** (1.0 / 3.0)))
+    g = np.stack(np.meshgrid(*(np.arange(k),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)[:n]
+    x = g + rng.uniform(-0.3, 0.3, g.shape) + np.asarray(offset)
+    x = x[rng.permutation(n)]
+    base = rng.choice([0.3, 0.5, 1.0], size=n, p=[0.5, 0.35, 0.15])
+    r = base * rng.uniform(0.9, 1.1, n)
+    return x.astype(np.float32), r.astype(np.float32)
+
+
+def make_clusters(rng: np.random.Generator, n_clusters: int, per: int, spread: float, offset) -> tuple:
+    """Clusters of particles scattered over a domain much larger than hash-table dims x cell width, so that
+    distant cells alias onto the same table entries (tests the distance check behind the grid query)."""
+    centres = rng.uniform(0.0, spread, (n_clusters, 3))
+    x = (centres[:, None, :] + rng.normal(0.0, 1.0, (n_clusters, per, 3))).reshape(-1, 3) + np.asarray(offset)
+    r = rng.uniform(0.2, 0.8, len(x))
+    return x.astype(np.float32), r.astype(np.float32)
+
+
+def build_list(x: np.ndarray, r: np.ndarray, skin: float, device: str, capacity: int) -> PairList:
+    pl = PairList(len(x), capacity, skin, device)
+    pl.build(
+        wp.array(x, dtype=wp.vec3, device=device),
+        wp.array(r, dtype=wp.float32, device=device),
+        float(r.max()),
+    )
+    return pl
+
+
+def expected_remap(old_pairs: np.ndarray, new_pairs: np.ndarray) -> np.ndarray:
+    slot = {p: k for k, p in enumerate(map(tuple, old_pairs.tolist()))}
+    return np.array([slot.get(p, -1) for p in map(tuple, new_pairs.tolist())], dtype=np.int64)
+
+
+# ---------------------------------------------------------------------------------------------- pair list
+
+
+@pytest.mark.parametrize("case", ["dense_pack", "aliased_clusters"])
+def test_pairs_match_brute_force(device, case):
+    """Reference: exact float64 O(N^2) pair set on the same float32 inputs. Tolerance: pairs within the
+    1e-5 relative band of the cut-off may go either way (float32 round-off of the distance test is ~1e-7
+    relative, see module docstring); all others must agree exactly. Also checks the stored order (row-major,
+    j ascending) and the counts/row_start/pair_count bookkeeping, which are exact integers."""
+    rng = np.random.default_rng(7)
+    if case == "dense_pack":
+        x, r = make_pack(rng, 1500, offset=(-7.3, 2.1, -40.0))
+        skin = 0.1
+    else:
+        x, r = make_clusters(rng, 40, 20, 120.0, offset=(-300.0, 150.0, 7.0))
+        skin = 0.25
+    strict, loose = brute_force_pairs(x, r, skin)
+    pl = build_list(x, r, skin, device, capacity=4 * len(loose) + 16)
+    pairs = pl.pairs_numpy()
+    assert int(pl.overflow.numpy()[0]) == 0 and not pl.overflowed()
+    assert int(pl.pair_count.numpy()[0]) == len(pairs) == int(pl.counts.numpy().sum())
+    assert_pairs_match(pairs, strict, loose)
+    assert_row_major(pairs, len(x))
+    counts = np.bincount(pairs[:, 0], minlength=len(x))
+    np.testing.assert_array_equal(pl.counts.numpy(), counts)
+    np.testing.assert_array_equal(pl.row_start.numpy(), np.concatenate([[0], np.cumsum(counts)[:-1]]))
+    np.testing.assert_array_equal(pl.x_ref.numpy(), x)
+    assert int(pl.rebuild_count.numpy()[0]) == 1
+    np.testing.assert_array_equal(pl.remap.numpy(), -1)  # first build: nothing to carry over
+    assert len(strict) > 500  # the configuration is not trivial
+
+
+def test_overflow_grow_and_rollback(device):
+    """Reference: the float64 brute-force pair set (band as in the module docstring) and exact integer
+    bookkeeping. With capacity < pair count the overflow word must hold the true count (sticky across a
+    later build that fits), the stored pairs must be a subset of the true ones; after grow() and a rebuild
+    the list is exact. remap after grow refers to the list before it; after restoring persistent_arrays()
+    (a solver's rollback) it refers to the restored list."""
+    rng = np.random.default_rng(11)
+    x0, r = make_pack(rng, 600)
+    skin = 0.1
+    strict, loose = brute_force_pairs(x0, r, skin)
+    assert strict == loose  # no borderline pairs here, so the true count is exact
+    true_count = len(strict)
+    cap = true_count // 2
+    xa = wp.array(x0, dtype=wp.vec3, device=device)
+    ra = wp.array(r, dtype=wp.float32, device=device)
+    r_max = float(r.max())
+    pl = PairList(len(x0), cap, skin, device)
+    pl.build(xa, ra, r_max)
+    assert pl.overflowed()
+    assert int(pl.overflow.numpy()[0]) == true_count
+    assert int(pl.pair_count.numpy()[0]) == true_count
+    stored = pl.pairs_numpy()
+    assert len(stored) == cap
+    assert set(map(tuple, stored.tolist())) <= strict
+
+    # A later build that fits must not clear the flag (the solver checks once per block of steps).
+    x_sparse = (x0 * 3.0).astype(np.float32)
+    xa.assign(x_sparse)
+    pl.build(xa, ra, r_max)
+    assert int(pl.pair_count.numpy()[0]) < cap
+    assert pl.overflowed()
+    sparse_pairs = pl.pairs_numpy()
+
+    pl.grow()
+    assert pl.capacity >= int(np.ceil(1.25 * true_count))
+    assert not pl.overflowed()
+    assert pl.pair_i.shape[0] == pl.remap.shape[0] == pl.capacity
+    np.testing.assert_array_equal(pl.pairs_numpy(), sparse_pairs)  # grow keeps the current list
+    xa.assign(x0)
+    pl.build(xa, ra, r_max)
+    assert not pl.overflowed()
+    pairs = pl.pairs_numpy()
+    assert_pairs_match(pairs, strict, loose)
+    assert_row_major(pairs, len(x0))
+    np.testing.assert_array_equal(pl.remap.numpy()[: len(pairs)], expected_remap(sparse_pairs, pairs))
+
+    # Rollback: snapshot, build elsewhere, restore, grow, rebuild -> remap against the snapshot's list.
+    snap = [wp.clone(a) for a in pl.persistent_arrays()]
+    xa.assign(x_sparse)
+    pl.build(xa, ra, r_max)
+    for a, s in zip(pl.persistent_arrays(), snap):
+        wp.copy(a, s)
+    np.testing.assert_array_equal(pl.pairs_numpy(), pairs)
+    pl.grow(min_capacity=2 * pl.capacity)
+    x1 = (x0 + rng.uniform(-0.02, 0.02, x0.shape)).astype(np.float32)
+    xa.assign(x1)
+    pl.build(xa, ra, r_max)
+    new_pairs = pl.pairs_numpy()
+    remap = pl.remap.numpy()
+    np.testing.assert_array_equal(remap[: len(new_pairs)], expected_remap(pairs, new_pairs))
+    assert np.all(remap[len(new_pairs) :] == -1)
+    assert int(pl.rebuild_count.numpy()[0]) == 5
+
+
+def test_remap_and_gather(device):
+    """Reference: pair identities. After moving particles and rebuilding, every pair present in both lists
+    must map to its old slot and new pairs to -1 (checked against a dictionary of the old list), and
+    gather_pair_data must carry vec3/float32/int32 data along (exact: it is a copy) and write zero for new
+    pairs and unused slots."""
+    rng = np.random.default_rng(5)
+    x0, r = make_pack(rng, 600)
+    skin = 0.1
+    n = len(x0)
+    xa = wp.array(x0, dtype=wp.vec3, device=device)
+    ra = wp.array(r, dtype=wp.float32, device=device)
+    pl = PairList(n, 8 * n, skin, device)
+    pl.build(xa, ra, float(r.max()))
+    old_pairs = pl.pairs_numpy()
+    k_old = len(old_pairs)
+
+    cap = pl.capacity
+    key = np.zeros(cap, np.int32)
+    key[:k_old] = old_pairs[:, 0] * n + old_pairs[:, 1]
+    vec = np.zeros((cap, 3), np.float32)
+    vec[:k_old] = np.column_stack([old_pairs, np.arange(k_old)])
+    old_i = wp.array(key, dtype=wp.int32, device=device)
+    old_f = wp.array(key.astype(np.float32), dtype=wp.float32, device=device)  # exact below 2^24
+    old_v = wp.array(vec, dtype=wp.vec3, device=device)
+
+    x1 = (x0 + rng.uniform(-0.15, 0.15, x0.shape)).astype(np.float32)
+    xa.assign(x1)
+    pl.build(xa, ra, float(r.max()))
+    new_pairs = pl.pairs_numpy()
+    k_new = len(new_pairs)
+    remap = pl.remap.numpy()
+    exp = expected_remap(old_pairs, new_pairs)
+    np.testing.assert_array_equal(remap[:k_new], exp)
+    assert np.all(remap[k_new:] == -1)
+    kept = exp >= 0
+    assert 0 < kept.sum() < k_new  # some pairs survive, some are new
+    np.testing.assert_array_equal(old_pairs[remap[:k_new][kept]], new_pairs[kept])
+
+    new_i = wp.full(cap, 7, dtype=wp.int32, device=device)
+    new_f = wp.full(cap, 7.0, dtype=wp.float32, device=device)
+    new_v = wp.full(cap, wp.vec3(7.0, 7.0, 7.0), dtype=wp.vec3, device=device)
+    for old, new in ((old_i, new_i), (old_f, new_f), (old_v, new_v)):
+        gather_pair_data(pl, old, new)
+    gi, gf, gv = new_i.numpy(), new_f.numpy(), new_v.numpy()
+    new_key = new_pairs[:, 0] * n + new_pairs[:, 1]
+    np.testing.assert_array_equal(gi[:k_new], np.where(kept, new_key, 0))
+    np.testing.assert_array_equal(gf[:k_new], np.where(kept, new_key, 0).astype(np.float32))
+    exp_v = np.where(kept[:, None], np.column_stack([new_pairs, exp]), 0).astype(np.float32)
+    np.testing.assert_array_equal(gv[:k_new], exp_v)
+    assert not gi[k_new:].any() and not gf[k_new:].any() and not gv[k_new:].any()
+
+
+def test_displacement_check(device):
+    """Reference: the rebuild criterion max_i |x_i - x_ref_i| > skin / 2. Displacements of 0.49 and 0.51 skin
+    are 1e-3 m from the threshold (skin 0.1 m), far above float32 round-off of positions of order 10 m
+    (~1e-6 m), so the decision is unambiguous."""
+    rng = np.random.default_rng(3)
+    x0, r = make_pack(rng, 300)
+    skin = 0.1
+    xa = wp.array(x0, dtype=wp.vec3, device=device)
+    ra = wp.array(r, dtype=wp.float32, device=device)
+    pl = PairList(len(x0), 16 * len(x0), skin, device)
+    assert pl.needs_rebuild()  # before the first build
+    pl.build(xa, ra, float(r.max()))
+
+    def moved(frac: float, which) -> bool:
+        d = rng.normal(size=x0.shape)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        x = x0.astype(np.float64).copy()
+        x[which] += frac * skin * d[which]
+        xa.assign(x.astype(np.float32))
+        pl.check_displacement(xa)
+        return pl.needs_rebuild()
+
+    assert not moved(0.0, slice(None))
+    assert not moved(0.49, slice(None))  # every particle just below skin/2
+    assert not moved(0.49, [123])
+    assert moved(0.51, [123])  # one particle beyond
+    assert moved(0.51, [len(x0) - 1])
+    assert not moved(0.3, slice(None))  # the flag is reset by each check
+    assert moved(5.0, slice(None))
+
+
+def test_deterministic(device):
+    """Reference: the list itself. Rebuilding (same object, and a fresh object) must give bit-identical
+    pair_i, pair_j, row_start and counts; on a GPU also identical to the CPU build (sorted rows, no atomics).
+    The configuration is checked to have no pair in the borderline band, where float32 evaluation order
+    (e.g. FMA contraction on the GPU) could legitimately differ."""
+    rng = np.random.default_rng(2)
+    x, r = make_pack(rng, 800, offset=(3.0, -1.0, 0.5))
+    skin = 0.1
+    strict, loose = brute_force_pairs(x, r, skin)
+    assert strict == loose
+
+    def arrays(pl):
+        return [a.numpy().copy() for a in (pl.pair_i, pl.pair_j, pl.row_start, pl.counts, pl.pair_count)]
+
+    pl = build_list(x, r, skin, device, capacity=4 * len(strict))
+    first = arrays(pl)
+    pl.build(
+        wp.array(x, dtype=wp.vec3, device=device),
+        wp.array(r, dtype=wp.float32, device=device),
+        float(r.max()),
+    )
+    devices = [device] if device == "cpu" else [device, "cpu"]
+    others = [arrays(pl)] + [arrays(build_list(x, r, skin, d, capacity=4 * len(strict))) for d in devices]
+    for other in others:
+        for a, b in zip(first, other):
+            np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(pl.remap.numpy()[: len(strict)], np.arange(len(strict)))
+
+
+def test_build_in_captured_graph(device):
+    """Reference: float64 brute force (band as in the module docstring) and the remap dictionary. The
+    displacement check plus ``wp.capture_if(need_rebuild, build)`` is captured once and replayed after
+    moving the particles in place: the graph must rebuild exactly when needed (device counter), and the
+    replayed build must give the exact list and a correct remap (no Python-side buffer swap baked in)."""
+    rng = np.random.default_rng(13)
+    x0, r = make_pack(rng, 500)
+    skin = 0.1
+    r_max = float(r.max())
+    xa = wp.array(x0, dtype=wp.vec3, device=device)
+    ra = wp.array(r, dtype=wp.float32, device=device)
+    pl = PairList(len(x0), 16 * len(x0), skin, device)
+    pl.build(xa, ra, r_max)
+
+    with wp.ScopedCapture(device=device) as cap:
+        pl.check_displacement(xa)
+        wp.capture_if(pl.need_rebuild, on_true=lambda: pl.build(xa, ra, r_max))
+    assert int(pl.rebuild_count.numpy()[0]) == 1  # capturing does not execute
+
+    xa.assign((x0 + 0.2 * skin).astype(np.float32))  # below skin/2: no rebuild
+    wp.capture_launch(cap.graph)
+    assert int(pl.rebuild_count.numpy()[0]) == 1
+    prev = pl.pairs_numpy()
+    for step in range(2):
+        x = (x0 + rng.uniform(-0.2, 0.2, x0.shape)).astype(np.float32)
+        xa.assign(x)
+        wp.capture_launch(cap.graph)
+        assert int(pl.rebuild_count.numpy()[0]) == 2 + step
+        pairs = pl.pairs_numpy()
+        assert_pairs_match(pairs, *brute_force_pairs(x, r, skin))
+        np.testing.assert_array_equal(pl.remap.numpy()[: len(pairs)], expected_remap(prev, pairs))
+        np.testing.assert_array_equal(pl.x_ref.numpy(), x)
+        prev = pairs
+
+
+# ---------------------------------------------------------------------------------------------- OBB test
+
+
+@wp.kernel
+def _obb_kernel(
+    xa: wp.array(dtype=wp.vec3),
+    qa: wp.array(dtype=wp.quat),
+    ha: wp.array(dtype=wp.vec3),
+    xb: wp.array(dtype=wp.vec3),
+    qb: wp.array(dtype=wp.quat),
+    hb: wp.array(dtype=wp.vec3),
+    # outputs
+    out: wp.array(dtype=wp.int32),
+):
+    t = wp.tid()
+    out[t] = obb_overlap(xa[t], qa[t], ha[t], xb[t], qb[t], hb[t])
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of unit quaternions (x, y, z, w), body-to-world, in float64."""
+    q = q.astype(np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of quaternions stored (x, y, z, w)."""
+    av, aw = a[..., :3], a[..., 3:]
+    bv, bw = b[..., :3], b[..., 3:]
+    v = aw * bv + bw * av + np.cross(av, bv)
+    w = aw * bw - np.sum(av * bv, axis=-1, keepdims=True)
+    return np.concatenate([v, w], axis=-1)
+
+
+def random_quats(rng: np.random.Generator, n: int) -> np.ndarray:
+    q = rng.normal(size=(n, 4))
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def sat_reference(xa, Ra, ha, xb, Rb, hb, tol_factor: float = 0.0) -> np.ndarray:
+    """float64 separating-axis test over the 15 axes, written with explicit world-frame axis vectors (A_i,
+    B_j, A_i x B_j, unnormalised). An axis separates if |d.L| > sum_k ha_k |A_k.L| + sum_k hb_k |B_k.L| + tol,
+    tol = tol_factor * (sum ha + sum hb) (0 for the exact test). Zero-length cross products never separate."""
+    d = xb - xa
+    A = np.moveaxis(Ra, -1, 1)  # (P, 3 axes, 3 comps): A[:, i] = i-th column of Ra
+    B = np.moveaxis(Rb, -1, 1)
+    axes = [A[:, i] for i in range(3)] + [B[:, j] for j in range(3)]
+    axes += [np.cross(A[:, i], B[:, j]) for i in range(3) for j in range(3)]
+    tol = tol_factor * (ha.sum(1) + hb.sum(1))
+    separated = np.zeros(len(d), dtype=bool)
+    for L in axes:
+        proj_a = np.sum(ha * np.abs(np.einsum("pkc,pc->pk", A, L)), axis=1)
+        proj_b = np.sum(hb * np.abs(np.einsum("pkc,pc->pk", B, L)), axis=1)
+        separated |= np.abs(np.sum(d * L, axis=1)) > proj_a + proj_b + tol
+    return ~separated
+
+
+def run_obb(device, xa, qa, ha, xb, qb, hb) -> np.ndarray:
+    args = [
+        wp.array(a.astype(np.float32), dtype=t, device=device)
+        for a, t in ((xa, wp.vec3), (qa, wp.quat), (ha, wp.vec3), (xb, wp.vec3), (qb, wp.quat), (hb, wp.vec3))
+    ]
+    out = wp.zeros(len(xa), dtype=wp.int32, device=device)
+    wp.launch(_obb_kernel, dim=len(xa), inputs=args, outputs=[out], device=device)
+    return out.numpy()
+
+
+def random_box_pairs(rng: np.random.Generator, p: int):
+    """Box pairs biased to hard cases: log-uniform half extents (aspect up to 40), centre distances up to the
+    sum of the circumradii, a quarter with B parallel to A (exactly, or within 1e-7..1e-3 rad, or turned by
+    90 degrees), half of those shifted along A's first axis to within +-1e-3 m of face-to-face touching."""
+    ha = np.exp(rng.uniform(np.log(0.05), np.log(2.0), (p, 3)))
+    hb = np.exp(rng.uniform(np.log(0.05), np.log(2.0), (p, 3)))
+    qa = random_quats(rng, p)
+    qb = random_quats(rng, p)
+    k = p // 4
+    small = rng.normal(size=(k, 3))
+    small /= np.linalg.norm(small, axis=1, keepdims=True)
+    angle = np.where(rng.uniform(size=k) < 0.3, 0.0, 10.0 ** rng.uniform(-7, -3, k))
+    angle = np.where(rng.uniform(size=k) < 0.2, np.pi / 2, angle)
+    dq = np.column_stack([small * np.sin(angle / 2)[:, None], np.cos(angle / 2)])
+    qb[:k] = quat_mul(qa[:k], dq)
+    Ra = quat_to_matrix(qa)
+    u = rng.normal(size=(p, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    dist = rng.uniform(0.0, 1.0, p) * (np.linalg.norm(ha, axis=1) + np.linalg.norm(hb, axis=1))
+    xa = rng.uniform(-5.0, 5.0, (p, 3))
+    xb = xa + u * dist[:, None]
+    # Face-to-face: B shifted along A's axis 0 to just touching +- 1e-3 (parallel pairs of the first quarter).
+    m = k // 2
+    gap = rng.uniform(-1e-3, 1e-3, m)
+    shift = Ra[:m, :, 0] * (ha[:m, 0] + hb[:m, 0] + gap)[:, None]
+    xb[:m] = xa[:m] + shift + Ra[:m, :, 1] * (rng.uniform(-0.5, 0.5, m) * ha[:m, 1])[:, None]
+    return xa, qa, ha, xb, qb, hb
+
+
+def sample_in_box(rng: np.random.Generator, h: np.ndarray, m: int) -> np.ndarray:
+    """m uniform points in each box [-h, h] (body frame), shape (P, m, 3)."""
+    return rng.uniform(-1.0, 1.0, (len(h), m, 3)) * h[:, None, :]
+
+
+def test_obb_overlap_matches_sat_and_sampling(device):
+    """References: (1) a float64 SAT over the 15 axes in explicit vector form: every pair that it calls
+    overlapping must be reported overlapping (never a false separation), and every pair reported
+    overlapping must overlap under the same SAT with radii inflated by 2 * OBB_EPS * (sum of half extents),
+    the most the device's epsilon can add (the factor 2 covers float32 round-off, ~1e-7, with boxes at most
+    one circumradius sum apart); (2) Monte-Carlo sampling, independent of SAT theory: if a sampled point of
+    box A lies inside box B, the pair must be reported overlapping."""
+    rng = np.random.default_rng(17)
+    p = 4000
+    xa, qa, ha, xb, qb, hb = random_box_pairs(rng, p)
+    # The device sees float32 inputs; the references use exactly those values.
+    xa, qa, ha, xb, qb, hb = (a.astype(np.float32).astype(np.float64) for a in (xa, qa, ha, xb, qb, hb))
+    got = run_obb(device, xa, qa, ha, xb, qb, hb).astype(bool)
+    Ra, Rb = quat_to_matrix(qa), quat_to_matrix(qb)
+    exact = sat_reference(xa, Ra, ha, xb, Rb, hb)
+    inflated = sat_reference(xa, Ra, ha, xb, Rb, hb, tol_factor=2.0 * OBB_EPS)
+    assert not np.any(exact & ~got), f"false separations: {np.nonzero(exact & ~got)[0][:10]}"
+    assert not np.any(got & ~inflated), f"overly conservative: {np.nonzero(got & ~inflated)[0][:10]}"
+    assert 0.2 < exact.mean() < 0.8  # both outcomes well represented
+
+    pts = sample_in_box(rng, ha, 256)
+    world = xa[:, None, :] + np.einsum("pij,pmj->pmi", Ra, pts)
+    in_b = np.einsum("pji,pmj->pmi", Rb, world - xb[:, None, :])
+    hit = np.any(np.all(np.abs(in_b) <= hb[:, None, :], axis=-1), axis=1)
+    assert not np.any(hit & ~got), f"sampled overlap reported separated: {np.nonzero(hit & ~got)[0][:10]}"
+    assert not np.any(hit & ~exact)  # the float64 SAT reference is itself consistent with sampling
+    assert hit.sum() > 0.5 * exact.sum()
+
+
+def superquadric_F(p: np.ndarray, abc: np.ndarray, mn: np.ndarray) -> np.ndarray:
+    """Inside-outside function F = ((|x|/a)^m + (|y|/b)^m)^(n/m) + (|z|/c)^n - 1 (body frame; F <= 0 inside)."""
+    q = np.abs(p) / abc[:, None, :]
+    m, n = mn[:, 0:1], mn[:, 1:2]
+    return (q[..., 0] ** m + q[..., 1] ** m) ** (n / m) + q[..., 2] ** n - 1.0
+
+
+def test_obb_overlap_conservative_for_superquadrics(device):
+    """Reference: Monte-Carlo overlap of two superquadrics (exponents 2..10, semi-axes 0.05..2 m): sampled
+    points inside particle A (F_A <= 0) that are also inside particle B (F_B <= 0) prove an overlap, and
+    then the OBB test on the semi-axes must report overlap (a superquadric lies inside its box). Exact:
+    no tolerance, a single miss fails."""
+    rng = np.random.default_rng(23)
+    p = 3000
+    ha = np.exp(rng.uniform(np.log(0.05), np.log(2.0), (p, 3)))
+    hb = np.exp(rng.uniform(np.log(0.05), np.log(2.0), (p, 3)))
+    mna = rng.uniform(2.0, 10.0, (p, 2))
+    mnb = rng.uniform(2.0, 10.0, (p, 2))
+    qa, qb = random_quats(rng, p), random_quats(rng, p)
+    u = rng.normal(size=(p, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    dist = rng.uniform(0.0, 0.9, p) * (np.linalg.norm(ha, axis=1) + np.linalg.norm(hb, axis=1))
+    xa = rng.uniform(-5.0, 5.0, (p, 3))
+    xb = xa + u * dist[:, None]
+    xa, qa, ha, xb, qb, hb = (a.astype(np.float32).astype(np.float64) for a in (xa, qa, ha, xb, qb, hb))
+    got = run_obb(device, xa, qa, ha, xb, qb, hb).astype(bool)
+    Ra, Rb = quat_to_matrix(qa), quat_to_matrix(qb)
+    pts = sample_in_box(rng, ha, 256)
+    inside_a = superquadric_F(pts, ha, mna) <= 0.0
+    world = xa[:, None, :] + np.einsum("pij,pmj->pmi", Ra, pts)
+    in_b = np.einsum("pji,pmj->pmi", Rb, world - xb[:, None, :])
+    hit = np.any(inside_a & (superquadric_F(in_b, hb, mnb) <= 0.0), axis=1)
+    assert hit.sum() > 0.2 * p  # many overlapping pairs are exercised
+    assert not np.any(hit & ~got), f"overlapping superquadrics culled: {np.nonzero(hit & ~got)[0][:10]}"
+    assert (~got).sum() > 0.1 * p  # and the test does cull
