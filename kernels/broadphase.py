@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Broad phase: a Verlet-style pair list of bounding spheres with a skin, built on ``wp.HashGrid``.
+"""Broad phase: a Verlet-style pair list of bounding spheres with a skin, built on a uniform cell grid.
 
 A pair is an unordered particle pair ``(i, j)``, ``i < j``, whose centres are strictly closer than
 ``r_i + r_j + skin`` (``r`` = bounding radius, float32 comparison ``|x_j - x_i|^2 < (r_i + r_j + skin)^2``).
@@ -9,8 +9,9 @@ overlapping bounding spheres is in the list, so the list is rebuilt only when
 
 The build is count -> exclusive scan -> fill (JAX-MD / Verlet-list style, no atomics), so the list is
 deterministic and identical on CPU and GPU: pairs are stored row by row in increasing ``i``, and within each
-row ``j`` is sorted ascending. Nothing in the build reads back to the host, so it can be captured in a CUDA
-graph or run in a conditional node (``wp.capture_if``).
+row ``j`` is sorted ascending. Nothing in the build reads back to the host or allocates (the scan is a tiled
+one with preallocated scratch), so it can be captured in a CUDA graph or run in a conditional node
+(``wp.capture_if``).
 
 Capacity is fixed. The total pair count is always stored (even when larger than the capacity) and a sticky
 overflow word records the largest count that did not fit, so the host can check every K steps, grow the
@@ -103,19 +104,85 @@ def obb_overlap(xa: wp.vec3, qa: wp.quat, ha: wp.vec3, xb: wp.vec3, qb: wp.quat,
     return 1
 
 
+# -- cell grid ----------------------------------------------------------------------------------------------
+# A uniform grid hashed by modulo onto a dims^3 table (Warp's HashGrid layout), but built with a counting sort
+# (atomic per-cell counters, the allocation-free scan below, a scatter) instead of ``wp.HashGrid.build``: the
+# latter's radix sort cannot be instantiated inside a CUDA conditional-node body (Warp 1.19 fails with
+# "radix_sort_temp_size: invalid device ordinal", then "wp_cuda_graph_create_exec: invalid argument"), and
+# the broad phase must run under ``wp.capture_if``. The order of points within a cell is therefore not
+# deterministic on the GPU, which is why each pair row is sorted afterwards.
+
+
 @wp.func
-def _grid_row(grid: wp.uint64, tid: int) -> int:
-    # Cell-sorted thread order (neighbouring threads query neighbouring cells); -1 only before the first
-    # grid build, which the launchers never allow, but fall back to the identity then.
-    i = wp.hash_grid_point_id(grid, tid)
-    if i < 0:
-        i = tid
-    return i
+def _cell_hash(cx: int, cy: int, cz: int, dims: int) -> int:
+    # Positive modulo, so negative coordinates wrap like positive ones.
+    mx = cx % dims
+    my = cy % dims
+    mz = cz % dims
+    if mx < 0:
+        mx += dims
+    if my < 0:
+        my += dims
+    if mz < 0:
+        mz += dims
+    return (mx * dims + my) * dims + mz
+
+
+@wp.func
+def _cell_of(p: wp.vec3, inv_w: float) -> wp.vec3i:
+    return wp.vec3i(int(wp.floor(p[0] * inv_w)), int(wp.floor(p[1] * inv_w)), int(wp.floor(p[2] * inv_w)))
+
+
+@wp.func
+def _cell_range_hi(lo: wp.vec3i, hi: wp.vec3i) -> wp.vec3i:
+    # At most 4 cells per axis (query radius <= cell width, plus the margin); the clamp also keeps a NaN or
+    # huge position from producing an endless loop (the solver's finiteness check reports those).
+    return wp.vec3i(wp.min(hi[0], lo[0] + 3), wp.min(hi[1], lo[1] + 3), wp.min(hi[2], lo[2] + 3))
+
+
+@wp.kernel
+def assign_cells_kernel(
+    x: wp.array(dtype=wp.vec3),
+    inv_w: float,
+    dims: int,
+    # outputs
+    cell_count: wp.array(dtype=wp.int32),
+    point_cell: wp.array(dtype=wp.int32),
+    point_rank: wp.array(dtype=wp.int32),
+):
+    """Table cell of each point and its rank within the cell (cell_count must be zero on entry)."""
+    i = wp.tid()
+    c = _cell_of(x[i], inv_w)
+    h = _cell_hash(c[0], c[1], c[2], dims)
+    point_cell[i] = h
+    point_rank[i] = wp.atomic_add(cell_count, h, 1)
+
+
+@wp.kernel
+def scatter_cells_kernel(
+    point_cell: wp.array(dtype=wp.int32),
+    point_rank: wp.array(dtype=wp.int32),
+    cell_start: wp.array(dtype=wp.int32),
+    # outputs
+    sorted_ids: wp.array(dtype=wp.int32),
+):
+    """Point ids grouped by table cell: cell h holds sorted_ids[cell_start[h] + k], k < cell_count[h]."""
+    i = wp.tid()
+    sorted_ids[cell_start[point_cell[i]] + point_rank[i]] = i
+
+
+# Relative enlargement of the query box: the cell range must cover every point that passes the float32
+# distance test, also when rounding puts x_j just past x_i + query radius.
+_QUERY_MARGIN = wp.constant(1.0e-5)
 
 
 @wp.kernel
 def count_pairs_kernel(
-    grid: wp.uint64,
+    sorted_ids: wp.array(dtype=wp.int32),
+    cell_start: wp.array(dtype=wp.int32),
+    cell_count: wp.array(dtype=wp.int32),
+    dims: int,
+    inv_w: float,
     x: wp.array(dtype=wp.vec3),
     radius: wp.array(dtype=wp.float32),
     r_max: float,
@@ -124,18 +191,26 @@ def count_pairs_kernel(
     counts: wp.array(dtype=wp.int32),
 ):
     """counts[i] = number of j > i with |x_j - x_i| < r_i + r_j + skin."""
-    i = _grid_row(grid, wp.tid())
+    # Cell-ordered threads: neighbouring threads read neighbouring cells.
+    i = sorted_ids[wp.tid()]
     xi = x[i]
     ri = radius[i]
-    query = wp.hash_grid_query(grid, xi, ri + r_max + skin)
-    j = int(0)  # noqa: UP018 (a dynamic Warp variable, mutated in the loop)
-    c = int(0)  # noqa: UP018
-    while wp.hash_grid_query_next(query, j):
-        # The grid returns every point of the visited cells, including aliased far-away cells.
-        if j > i:
-            cut = ri + radius[j] + skin
-            if wp.length_sq(x[j] - xi) < cut * cut:
-                c += 1
+    q = (ri + r_max + skin) * (1.0 + _QUERY_MARGIN)
+    lo = _cell_of(xi - wp.vec3(q, q, q), inv_w)
+    hi = _cell_range_hi(lo, _cell_of(xi + wp.vec3(q, q, q), inv_w))
+    c = int(0)  # noqa: UP018 (a dynamic Warp variable, mutated in the loop)
+    for gx in range(lo[0], hi[0] + 1):
+        for gy in range(lo[1], hi[1] + 1):
+            for gz in range(lo[2], hi[2] + 1):
+                h = _cell_hash(gx, gy, gz, dims)
+                s = cell_start[h]
+                for k in range(s, s + cell_count[h]):
+                    j = sorted_ids[k]
+                    # Cells alias (modulo table): the distance test is what decides.
+                    if j > i:
+                        cut = ri + radius[j] + skin
+                        if wp.length_sq(x[j] - xi) < cut * cut:
+                            c += 1
     counts[i] = c
 
 
@@ -163,7 +238,11 @@ def finalize_count_kernel(
 
 @wp.kernel
 def fill_pairs_kernel(
-    grid: wp.uint64,
+    sorted_ids: wp.array(dtype=wp.int32),
+    cell_start: wp.array(dtype=wp.int32),
+    cell_count: wp.array(dtype=wp.int32),
+    dims: int,
+    inv_w: float,
     x: wp.array(dtype=wp.vec3),
     radius: wp.array(dtype=wp.float32),
     r_max: float,
@@ -177,24 +256,31 @@ def fill_pairs_kernel(
 ):
     """Writes row i into slots row_start[i] ... row_start[i] + counts[i] - 1 (those below capacity), j
     ascending within the row."""
-    i = _grid_row(grid, wp.tid())
+    i = sorted_ids[wp.tid()]
     xi = x[i]
     ri = radius[i]
     start = row_start[i]
     end = wp.min(start + counts[i], capacity)
-    query = wp.hash_grid_query(grid, xi, ri + r_max + skin)
-    j = int(0)  # noqa: UP018 (a dynamic Warp variable, mutated in the loop)
-    k = start
-    while wp.hash_grid_query_next(query, j):
-        if j > i:
-            cut = ri + radius[j] + skin
-            if wp.length_sq(x[j] - xi) < cut * cut:
-                if k < end:
-                    pair_i[k] = i
-                    pair_j[k] = j
-                k += 1
-    # Insertion sort of the row: the grid's visiting order is an implementation detail, a sorted row makes
-    # the list identical across devices and lets the remap binary-search it. Rows are short (tens).
+    q = (ri + r_max + skin) * (1.0 + _QUERY_MARGIN)
+    lo = _cell_of(xi - wp.vec3(q, q, q), inv_w)
+    hi = _cell_range_hi(lo, _cell_of(xi + wp.vec3(q, q, q), inv_w))
+    n = start
+    for gx in range(lo[0], hi[0] + 1):
+        for gy in range(lo[1], hi[1] + 1):
+            for gz in range(lo[2], hi[2] + 1):
+                h = _cell_hash(gx, gy, gz, dims)
+                s = cell_start[h]
+                for k in range(s, s + cell_count[h]):
+                    j = sorted_ids[k]
+                    if j > i:
+                        cut = ri + radius[j] + skin
+                        if wp.length_sq(x[j] - xi) < cut * cut:
+                            if n < end:
+                                pair_i[n] = i
+                                pair_j[n] = j
+                            n += 1
+    # Insertion sort of the row: the order within a cell is that of the atomic counters, a sorted row makes
+    # the list identical across runs and devices and lets the remap binary-search it. Rows are short (tens).
     for a in range(start + 1, end):
         v = pair_j[a]
         b = a - 1
@@ -279,17 +365,152 @@ def check_displacement_kernel(
         need_rebuild[0] = 1
 
 
+# Exclusive scan of the row counts. Warp's ``wp.utils.array_scan`` allocates CUB temporary storage on CUDA,
+# which a conditional-node body graph (``wp.capture_if``) rejects ("unsupported operation (memory
+# allocation)"), so the build uses this allocation-free tiled scan: each level scans tiles of SCAN_TILE
+# counts and writes one sum per tile, the tile sums are scanned the same way (one level per factor
+# SCAN_TILE of N), and the offsets are added back level by level. Integer arithmetic: exact, deterministic.
+SCAN_TILE = wp.constant(1024)
+SCAN_BLOCK_DIM = 256
+
+
+@wp.kernel
+def tile_scan_kernel(
+    src: wp.array(dtype=wp.int32),
+    # outputs
+    dst: wp.array(dtype=wp.int32),
+    tile_sums: wp.array(dtype=wp.int32),
+):
+    """Exclusive scan within each tile of SCAN_TILE elements, and each tile's total (zero-padded tail)."""
+    b = wp.tid()
+    t = wp.tile_load(src, shape=SCAN_TILE, offset=b * SCAN_TILE)
+    wp.tile_store(dst, wp.tile_scan_exclusive(t), offset=b * SCAN_TILE)
+    wp.tile_store(tile_sums, wp.tile_sum(t), offset=b)
+
+
+@wp.kernel
+def add_tile_offsets_kernel(
+    offsets: wp.array(dtype=wp.int32),
+    # outputs
+    dst: wp.array(dtype=wp.int32),
+):
+    """dst[i] += offsets[i // SCAN_TILE]: turns per-tile scans into a global one."""
+    i = wp.tid()
+    dst[i] = dst[i] + offsets[i // SCAN_TILE]
+
+
+def scan_scratch(n: int, device) -> list[tuple[wp.array, wp.array]]:
+    """Scratch arrays for :func:`launch_exclusive_scan` of ``n`` int32 values: per level above the first,
+    (tile sums of the level below, their scan); plus a final 1-element sink. Allocate once, outside any
+    capture."""
+    levels = []
+    m = n
+    while m > SCAN_TILE:
+        m = (m + SCAN_TILE - 1) // SCAN_TILE
+        levels.append(
+            (wp.zeros(m, dtype=wp.int32, device=device), wp.zeros(m, dtype=wp.int32, device=device))
+        )
+    levels.append((wp.zeros(1, dtype=wp.int32, device=device), None))
+    return levels
+
+
+def launch_exclusive_scan(src: wp.array, dst: wp.array, scratch: list[tuple[wp.array, wp.array]]) -> None:
+    """``dst[i] = sum(src[:i])`` for int32 arrays of length n (n >= 1), without allocating (capturable, also
+    inside conditional nodes).
+
+    Args:
+        src: int32, shape (n,).
+        dst: Output, int32, shape (n,); must not alias ``src``.
+        scratch: From ``scan_scratch(n, device)``.
+    """
+    device = dst.device
+    level_src = [src] + [s for s, _ in scratch[:-1]]
+    level_dst = [dst] + [e for _, e in scratch[:-1]]
+    level_sums = [s for s, _ in scratch]
+    for a, d, sums in zip(level_src, level_dst, level_sums, strict=True):
+        tiles = (a.shape[0] + SCAN_TILE - 1) // SCAN_TILE
+        wp.launch_tiled(
+            tile_scan_kernel,
+            dim=[tiles],
+            inputs=[a],
+            outputs=[d, sums],
+            block_dim=SCAN_BLOCK_DIM,
+            device=device,
+        )
+    for lvl in range(len(level_dst) - 2, -1, -1):
+        d = level_dst[lvl]
+        wp.launch(
+            add_tile_offsets_kernel, dim=d.shape[0], inputs=[level_dst[lvl + 1]], outputs=[d], device=device
+        )
+
+
 def grid_dims(particle_count: int, max_dim: int = 128) -> int:
-    """Hash-table cells per axis for ``particle_count`` points: about ``2 N^(1/3)``, in [1, max_dim].
+    """Table cells per axis for ``particle_count`` points: about ``2 N^(1/3)``, in [4, max_dim].
 
     With cell width ``2 r_max + skin`` a dense pack has roughly one to a few points per cell, so ~N^(1/3)
-    cells per axis span it; the factor 2 leaves room for looser packs before distant cells alias.
+    cells per axis span it; the factor 2 leaves room for looser packs before distant cells alias. At least
+    4, so that the up to 4 cells a query visits per axis are distinct table entries (no double counting).
     """
-    return max(1, min(max_dim, int(math.ceil(2.0 * max(particle_count, 1) ** (1.0 / 3.0)))))
+    return max(4, min(max_dim, int(math.ceil(2.0 * max(particle_count, 1) ** (1.0 / 3.0)))))
+
+
+class CellGrid:
+    """Uniform grid of the particle centres, hashed onto a ``dims^3`` table, built without allocation.
+
+    Args:
+        particle_count: Number of points N (fixed).
+        dims: Table cells per axis (see :func:`grid_dims`; at least 4).
+        device: Warp device.
+    """
+
+    def __init__(self, particle_count: int, dims: int, device) -> None:
+        if dims < 4:
+            raise ValueError(f"dims must be >= 4, got {dims}")
+        n = max(int(particle_count), 1)
+        self.dims = int(dims)
+        """Table cells per axis."""
+        self.cell_width = 1.0
+        """Cell width of the last build [m]."""
+        cells = self.dims**3
+        self.cell_count = wp.zeros(cells, dtype=wp.int32, device=device)
+        """Points per table cell, int32, shape (dims^3,)."""
+        self.cell_start = wp.zeros(cells, dtype=wp.int32, device=device)
+        """First slot of each table cell in ``sorted_ids``, int32, shape (dims^3,)."""
+        self.sorted_ids = wp.zeros(n, dtype=wp.int32, device=device)
+        """Point ids grouped by table cell, int32, shape (N,)."""
+        self.point_cell = wp.zeros(n, dtype=wp.int32, device=device)
+        self.point_rank = wp.zeros(n, dtype=wp.int32, device=device)
+        self._scan_scratch = scan_scratch(cells, device)
+
+    def build(self, x: wp.array, cell_width: float) -> None:
+        """Bins the points ``x`` (vec3, shape (N,)) [m] into cells of width ``cell_width`` [m] (a Python
+        scalar, baked into a captured graph). Launch-only: memset, two kernels and the tiled scan."""
+        self.cell_width = float(cell_width)
+        d = x.device
+        self.cell_count.zero_()
+        wp.launch(
+            assign_cells_kernel,
+            dim=x.shape[0],
+            inputs=[x, 1.0 / self.cell_width, self.dims],
+            outputs=[self.cell_count, self.point_cell, self.point_rank],
+            device=d,
+        )
+        launch_exclusive_scan(self.cell_count, self.cell_start, self._scan_scratch)
+        wp.launch(
+            scatter_cells_kernel,
+            dim=x.shape[0],
+            inputs=[self.point_cell, self.point_rank, self.cell_start],
+            outputs=[self.sorted_ids],
+            device=d,
+        )
+
+    def query_args(self) -> list:
+        """Leading arguments of the query kernels: sorted_ids, cell_start, cell_count, dims, 1 / width."""
+        return [self.sorted_ids, self.cell_start, self.cell_count, self.dims, 1.0 / self.cell_width]
 
 
 def launch_count_pairs(
-    grid: wp.HashGrid,
+    grid: CellGrid,
     x: wp.array,
     bounding_radius: wp.array,
     r_max: float,
@@ -299,17 +520,19 @@ def launch_count_pairs(
     """Per-row pair counts (grid must be built on ``x`` with cell width >= ``2 r_max + skin``).
 
     Args:
-        grid: Hash grid built on ``x``.
+        grid: Cell grid built on ``x``.
         x: Particle centres [m], vec3, shape (N,).
         bounding_radius: Bounding-sphere radii [m], float32, shape (N,).
         r_max: Upper bound of ``bounding_radius`` [m] (sets the query radius; baked into a captured graph).
         skin: Verlet skin [m].
         counts: Output, int32, shape (N,).
     """
+    if 2.0 * r_max + skin > grid.cell_width * (1.0 + 1.0e-6):
+        raise ValueError(f"cell width {grid.cell_width} < 2 r_max + skin = {2.0 * r_max + skin}")
     wp.launch(
         count_pairs_kernel,
         dim=x.shape[0],
-        inputs=[grid.id, x, bounding_radius, float(r_max), float(skin)],
+        inputs=[*grid.query_args(), x, bounding_radius, float(r_max), float(skin)],
         outputs=[counts],
         device=x.device,
     )
@@ -335,7 +558,7 @@ def launch_finalize_count(
 
 
 def launch_fill_pairs(
-    grid: wp.HashGrid,
+    grid: CellGrid,
     x: wp.array,
     bounding_radius: wp.array,
     r_max: float,
@@ -349,7 +572,16 @@ def launch_fill_pairs(
     wp.launch(
         fill_pairs_kernel,
         dim=x.shape[0],
-        inputs=[grid.id, x, bounding_radius, float(r_max), float(skin), row_start, counts, pair_i.shape[0]],
+        inputs=[
+            *grid.query_args(),
+            x,
+            bounding_radius,
+            float(r_max),
+            float(skin),
+            row_start,
+            counts,
+            pair_i.shape[0],
+        ],
         outputs=[pair_i, pair_j],
         device=x.device,
     )
@@ -422,6 +654,10 @@ def launch_check_displacement(x: wp.array, x_ref: wp.array, half_skin: float, ne
 
 __all__ = [
     "OBB_EPS",
+    "CellGrid",
+    "assign_cells_kernel",
+    "scatter_cells_kernel",
+    "add_tile_offsets_kernel",
     "check_displacement_kernel",
     "count_pairs_kernel",
     "fill_pairs_kernel",
@@ -431,10 +667,13 @@ __all__ = [
     "grid_dims",
     "launch_check_displacement",
     "launch_count_pairs",
+    "launch_exclusive_scan",
     "launch_fill_pairs",
     "launch_finalize_count",
     "launch_gather_pair_data",
     "launch_remap_pairs",
     "obb_overlap",
     "remap_pairs_kernel",
+    "scan_scratch",
+    "tile_scan_kernel",
 ]

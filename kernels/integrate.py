@@ -27,6 +27,11 @@ Scheme (one step of size ``dt``, forces and torques evaluated once at the start 
      without secular drift.
   4. ``q`` is renormalised and ``w = R(q_new) (L_b / I)``.
 
+* ``lock_rotation`` (a per-run switch, specialised at code-generation time): orientations are left unchanged
+  and ``w = 0``; torques are discarded.
+* The force and torque accumulators ``f`` and ``t`` are cleared at the end of the step (fused "clear forces"),
+  ready for the contact and wall kernels of the next step.
+
 Precision: the state is float32, but steps 1-4 are evaluated in float64 inside the kernel and rounded once
 when stored. Because the state holds ``w`` rather than ``L``, every step takes ``w`` into the body frame and
 back out; in float32 that round trip (and the rounded ``cos`` of the small sub-step angles) changes ``|L|`` by
@@ -36,11 +41,6 @@ scale-invariant float32 rotation, by -2e-5 with float64 frame changes but float3
 about 1e-5 (an unbiased random walk of the final roundings) with everything in float64. The cost is about 200
 float64 operations and 10 float64 sin/cos per particle and step, small next to the contact stage on
 data-centre GPUs.
-
-* ``lock_rotation`` (a per-run switch, specialised at code-generation time): orientations are left unchanged
-  and ``w = 0``; torques are discarded.
-* The force and torque accumulators ``f`` and ``t`` are cleared at the end of the step (fused "clear forces"),
-  ready for the contact and wall kernels of the next step.
 
 Energies (:func:`compute_energies`) are accumulated in float64 with atomic adds into a 5-vector
 ``[potential, translational kinetic, rotational kinetic, dissipated, reserved (0)]`` [J].

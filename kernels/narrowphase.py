@@ -210,6 +210,8 @@ def _make_deepest(spec, general, settings: NarrowphaseSettings):
     ):
         """Deepest point of A in B in A's body frame. Returns (y, converged, iterations, N_B(y), fallback)."""
         c = -(wp.transpose(M) * t)  # B's centre in A's body frame
+        if wp.length(c) < 1.0e-6 * rA:
+            c = wp.vec3(0.0, 0.0, rA)  # coincident centres: any direction (the pair is flagged if it fails)
         y0 = c / spec.gauge(c, abcA, mnA)
         if wflag != 0:
             # warm start if it is deeper than the centre-line point (MFiX keeps the better of the two guesses)

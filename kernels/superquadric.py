@@ -257,22 +257,16 @@ def _build(m: float | None, n: float | None, equal: bool, name: str) -> ShapeFun
         wu = w / u
         # Hessian of S: d2S/dx2 = n/a^2 [(n-m) u^(n/m-2) X^(2m-2) + (m-1) u^(n/m-1) X^(m-2)], cross xy term
         # n (n-m) u^(n/m-2) X^(m-1) Y^(m-1) sx sy / (a b), d2S/dz2 = n (n-1) Z^(n-2) / c^2.
-        hxx = ne * ((ne - me) * wu / u * (Xm2 * X) * (Xm2 * X) + (me - 1.0) * wu * Xm2) / (abc[0] * abc[0])
-        hyy = ne * ((ne - me) * wu / u * (Ym2 * Y) * (Ym2 * Y) + (me - 1.0) * wu * Ym2) / (abc[1] * abc[1])
+        # X^(m-1) / u (<= 1/X) first: wu / u = u^(n/m-2) overflows float32 near the c axis when n < m (u is
+        # clamped at _TINY: 1e45 for n/m = 1/2), and inf * 0 gave a NaN Hessian on the axis.
+        xu = (Xm2 * X) / u
+        yu = (Ym2 * Y) / u
+        hxx = ne * ((ne - me) * wu * xu * (Xm2 * X) + (me - 1.0) * wu * Xm2) / (abc[0] * abc[0])
+        hyy = ne * ((ne - me) * wu * yu * (Ym2 * Y) + (me - 1.0) * wu * Ym2) / (abc[1] * abc[1])
         hzz = ne * (ne - 1.0) * Zn2 / (abc[2] * abc[2])
         hxy = float(0.0)
         if wp.static(not EQUAL):
-            hxy = (
-                ne
-                * (ne - me)
-                * wu
-                / u
-                * (Xm2 * X)
-                * (Ym2 * Y)
-                * wp.sign(p[0])
-                * wp.sign(p[1])
-                / (abc[0] * abc[1])
-            )
+            hxy = ne * (ne - me) * wu * xu * (Ym2 * Y) * wp.sign(p[0]) * wp.sign(p[1]) / (abc[0] * abc[1])
         HS = wp.mat33(hxx, hxy, 0.0, hxy, hyy, 0.0, 0.0, 0.0, hzz)
         Nn = root(S, mn[1])
         # N = S^(1/n): grad N = N/(n S) grad S;  H_N = N/(n S) [H_S + (1/n - 1) grad S grad S^T / S]

@@ -9,6 +9,16 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+from sqwarp.config import ConfigError, load_config  # noqa: E402
 from sqwarp.shapes import Superquadric  # noqa: E402
 
-__all__ = ["Superquadric", "__version__"]
+
+def run(config, out=None, device=None, **kwargs):
+    """Run one simulation from a config (path, TOML text, dict or Config) into a run directory; see
+    :func:`sqwarp.runner.run` for the arguments and the returned :class:`~sqwarp.runner.RunResult`."""
+    from sqwarp.runner import run as _run
+
+    return _run(config, out=out, device=device, **kwargs)
+
+
+__all__ = ["ConfigError", "Superquadric", "__version__", "load_config", "run"]

@@ -56,9 +56,9 @@ class PairList:
         """Number of pair slots."""
         n = self.particle_count
         d = self.device
-        self.grid = wp.HashGrid(*(bp.grid_dims(n),) * 3, device=d)
-        """Hash grid over the particle centres, rebuilt by every :meth:`build`."""
-        self.grid.reserve(max(n, 1))
+        self.grid = bp.CellGrid(n, bp.grid_dims(n), d)
+        """Cell grid over the particle centres (allocation-free, see ``kernels/broadphase.py``), rebuilt
+        by every :meth:`build`."""
         self.counts = wp.zeros(n, dtype=wp.int32, device=d)
         """Pairs per row i (j > i) at the last build, int32, shape (N,)."""
         self.row_start = wp.zeros(n, dtype=wp.int32, device=d)
@@ -75,6 +75,7 @@ class PairList:
         """1 if the last displacement check found a move beyond ``skin / 2`` (starts at 1), int32, (1,)."""
         self.rebuild_count = wp.zeros(1, dtype=wp.int32, device=d)
         """Number of builds so far, counted on the device (so also inside graphs), int32, shape (1,)."""
+        self._scan_scratch = bp.scan_scratch(n, d)
         self._alloc_pairs(self.capacity)
 
     # -- allocation ---------------------------------------------------------------------------------------
@@ -117,10 +118,11 @@ class PairList:
         wp.copy(self._old_row_start, self.row_start)
         wp.copy(self._old_counts, self.counts)
         wp.copy(self._old_valid_count, self.valid_count)
-        # Cell width >= the largest query radius r_i + r_max + skin: every query visits at most 3^3 cells.
+        # Cell width >= the largest query radius r_i + r_max + skin: a query visits at most 3 (rarely 4)
+        # cells per axis.
         self.grid.build(x, 2.0 * float(r_max) + self.skin)
         bp.launch_count_pairs(self.grid, x, bounding_radius, r_max, self.skin, self.counts)
-        wp.utils.array_scan(self.counts, self.row_start, inclusive=False)
+        bp.launch_exclusive_scan(self.counts, self.row_start, self._scan_scratch)
         bp.launch_finalize_count(
             self.row_start,
             self.counts,

@@ -5,9 +5,9 @@ Deepest-point definition (body frame of a particle with semi-axes ``(a, b, c)`` 
 
     S(x) = ((|x|/a)^m + (|y|/b)^m)^(n/m) + (|z|/c)^n,    gauge N(x) = S(x)^(1/n)   (N = 1 on the surface)
 
-For particles A and B, ``p_A`` is the point of A's surface that minimises ``N_B`` (the point of A deepest inside
-B), ``p_B`` the point of B's surface that minimises ``N_A``. The pair is in contact iff ``N_B(p_A) < 1``. With
-``n_A``, ``n_B`` the outward unit normals at ``p_A``, ``p_B``, the contact normal is
+For particles A and B, ``p_A`` is the point of A's surface that minimises ``N_B`` (the point of A deepest
+inside B), ``p_B`` the point of B's surface that minimises ``N_A``. The pair is in contact iff
+``N_B(p_A) < 1``. With ``n_A``, ``n_B`` the outward unit normals at ``p_A``, ``p_B``, the contact normal is
 ``n = normalize(n_A - n_B)`` (from A towards B) and the overlap is ``delta = (p_A - p_B) . n`` [m].
 
 The Warp narrow phase solves the stationarity (Lagrange) conditions of this problem by Newton iterations. This
@@ -23,20 +23,25 @@ module deliberately does *not*: it finds the minimiser by
    surface (a parametrisation-free search on the surface itself). The best node becomes the new centre;
    the step halves when it is interior (|i|, |j| <= 1) and doubles (capped) when it is on the rim, so the
    search both walks and zooms. It stops at ``h = 1e-6 max(a,b,c)``;
-3. a polish by two quadratic-interpolation steps: a quadratic model of the objective is fitted to a 3 x 3
-   stencil of *values* (spacing ``3e-6 max(a,b,c)``) in the same tangent coordinates and its minimiser is
-   taken when it does not raise the objective. Comparisons of values alone resolve the minimiser only to
-   ~sqrt(eps) ~ 1e-8 (the objective is quadratic there); the fitted model resolves it to ~1e-10 relative,
-   limited by the O(h^2) truncation and eps/h round-off of the stencil.
+3. a polish by model-based descent: the gradient (fourth-order central differences, +-h and +-2h,
+   ``h = 3e-5 max(a,b,c)``) and Hessian (second order) of the objective in the same tangent coordinates are
+   estimated from a 13-point stencil of *values*, and the model's minimiser is tried with a short line
+   search, repeated until the step is below round-off. Comparisons of values alone resolve the minimiser
+   only to ~sqrt(eps) ~ 1e-8 (the objective is quadratic there) and the compass search can stall in the
+   narrow curved valleys of blocky particles (an edge lying along a face); the model resolves the point to
+   ~eps/h ~ 1e-11 relative (truncation O(h^4) is smaller) and walks along such valleys.
 
 The minimum over a convex body of the convex function N_B is unique when B's centre lies outside A, but
 N_B restricted to A's *surface* can also have local minima on A's far side; these have much larger values
 than the near-side minimum, so the global sampling stage selects the right basin.
 
-Accuracy (smooth cases, float64): positions ~1e-10 relative to the particle size, normals ~1e-10, overlaps
-~1e-12 (the overlap is stationary in the tangential position error). Flat face-to-face contacts of blocky
-particles have an almost constant objective over the face, so the point there is ill-determined, but the
-overlap and normal are not (errors of order (position error)^(m-1)).
+Accuracy (float64, measured on random pairs of the 12 classes aspect {1/3, 1, 3} x blockiness {2, 3, 5, 8},
+also mixed and separated): deepest points and normals agree with a 2.5x denser global grid to ~4e-10 of the
+particle size, overlaps to ~3e-12, and the independent stationarity condition (n_A antiparallel to grad N_B
+at p_A) holds to ~1e-9 rad. Flat face-to-face contacts of blocky particles have an almost constant objective
+over the face, so the point there is ill-determined, but the overlap and normal are not (their errors are of
+order (position error / a)^(m-1)). Cost: ~0.2 ms per deepest point on one CPU core (about 4 s for
+``contact_geometry`` on 12 x 1000 pairs, 15 s for generating them with ``random_overlapping_pairs``).
 
 Arrays are batched over K pairs: positions ``(K, 3)``, quaternions ``(K, 4)`` in (x, y, z, w) order,
 body-to-world; ``abc`` ``(K, 3)`` or ``(3,)``, ``mn`` ``(K, 2)`` or ``(2,)``; everything float64.
@@ -54,13 +59,17 @@ _TINY = 1.0e-300
 # Default number of samples per cube face edge for the global stage (6 g^2 samples); see module docstring.
 DEFAULT_GRID = 16
 # Pattern-search stop step and polish stencil spacing, in units of max(a, b, c).
-_H_MIN = 1.0e-6
+_H_MIN = 1.0e-9
 _H_FIT = 3.0e-5
 # Pairs per chunk of the global sampling stage (bounds memory at ~chunk * 6 g^2 doubles per array).
 _GLOBAL_CHUNK_POINTS = 65536
 _BATCH_CHUNK = 2048
 
 _EPS = np.finfo(np.float64).eps
+# Round-off of one objective evaluation S_B, in units of eps |S_B| per unit of B's larger exponent: the
+# coordinates in B's frame carry a few ulp of the transform and the power sum amplifies their relative error
+# by the exponent (measured spread of re-evaluations at one point: 5 eps for n = 2, 60 eps for n = 8).
+_NOISE_PER_EXPONENT = 8.0
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -241,15 +250,24 @@ def random_quaternions(rng: np.random.Generator, K: int) -> np.ndarray:
     u1, u2, u3 = rng.random((3, K))
     s1, s2 = np.sqrt(1.0 - u1), np.sqrt(u1)
     return np.stack(
-        [s1 * np.sin(2 * np.pi * u2), s1 * np.cos(2 * np.pi * u2), s2 * np.sin(2 * np.pi * u3), s2 * np.cos(2 * np.pi * u3)],
+        [
+            s1 * np.sin(2 * np.pi * u2),
+            s1 * np.cos(2 * np.pi * u2),
+            s2 * np.sin(2 * np.pi * u3),
+            s2 * np.cos(2 * np.pi * u3),
+        ],
         axis=-1,
     )
 
 
 def from_aspect(aspect: float, blockiness: float, d_eq: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Semi-axes and exponents of the superquadric ``a = b``, ``c = aspect * a``, ``m = n = blockiness`` whose
-    volume equals that of a sphere of diameter ``d_eq`` [m]: ``a = (pi d^3 / (48 A k(B)))^(1/3)`` with
-    ``k(B) = Gamma(1 + 1/B)^3 / Gamma(1 + 3/B)`` (volume ``8 a b c k(B)``). Returns ``abc (3,)``, ``mn (2,)``."""
+    """Semi-axes and exponents of the superquadric ``a = b``, ``c = aspect * a``, ``m = n = blockiness``
+    whose volume equals that of a sphere of diameter ``d_eq`` [m]: ``a = (pi d^3 / (48 A k(B)))^(1/3)`` with
+    ``k(B) = Gamma(1 + 1/B)^3 / Gamma(1 + 3/B)`` (volume ``8 a b c k(B)``).
+
+    Returns:
+        ``abc`` ``(3,)`` [m] and ``mn`` ``(2,)``, float64.
+    """
     k = math.gamma(1.0 + 1.0 / blockiness) ** 3 / math.gamma(1.0 + 3.0 / blockiness)
     a = (math.pi * d_eq**3 / (48.0 * aspect * k)) ** (1.0 / 3.0)
     return np.array([a, a, aspect * a]), np.array([float(blockiness), float(blockiness)])
@@ -261,8 +279,8 @@ def from_aspect(aspect: float, blockiness: float, d_eq: float = 1.0) -> tuple[np
 
 @dataclass(frozen=True)
 class Body:
-    """A batch of K posed superquadrics: centres ``x`` ``(K, 3)`` [m], quaternions ``q`` ``(K, 4)`` (x, y, z, w,
-    body-to-world), semi-axes ``abc`` ``(K, 3)`` [m], exponents ``mn`` ``(K, 2)``; float64."""
+    """A batch of K posed superquadrics: centres ``x`` ``(K, 3)`` [m], quaternions ``q`` ``(K, 4)``
+    (x, y, z, w, body-to-world), semi-axes ``abc`` ``(K, 3)`` [m], exponents ``mn`` ``(K, 2)``; float64."""
 
     x: np.ndarray
     q: np.ndarray
@@ -270,17 +288,12 @@ class Body:
     mn: np.ndarray
 
     @staticmethod
-    def make(x, q, abc, mn) -> Body:
-        """Broadcast and convert the arguments to a ``Body`` of float64 ``(K, .)`` arrays."""
-        x = np.atleast_2d(np.asarray(x, dtype=np.float64))
-        q = np.atleast_2d(np.asarray(q, dtype=np.float64))
-        K = max(x.shape[0], q.shape[0], np.atleast_2d(abc).shape[0], np.atleast_2d(mn).shape[0])
-        return Body(
-            np.ascontiguousarray(np.broadcast_to(x, (K, 3))),
-            np.ascontiguousarray(np.broadcast_to(q, (K, 4))),
-            np.ascontiguousarray(np.broadcast_to(np.asarray(abc, dtype=np.float64), (K, 3))),
-            np.ascontiguousarray(np.broadcast_to(np.asarray(mn, dtype=np.float64), (K, 2))),
-        )
+    def make(x, q, abc, mn, K: int | None = None) -> Body:
+        """Broadcast and convert the arguments to a ``Body`` of float64 ``(K, .)`` arrays (``K`` defaults to
+        the largest leading dimension)."""
+        args = [np.atleast_2d(np.asarray(v, dtype=np.float64)) for v in (x, q, abc, mn)]
+        K = max(v.shape[0] for v in args) if K is None else K
+        return Body(*(np.ascontiguousarray(np.broadcast_to(v, (K, v.shape[1]))) for v in args))
 
     def take(self, sl) -> Body:
         return Body(self.x[sl], self.q[sl], self.abc[sl], self.mn[sl])
@@ -312,8 +325,12 @@ class _Problem:
 
     def __init__(self, A: Body, B: Body):
         col = np.s_[:, None]
-        self.sA = _Shape(A.abc[:, 0][col], A.abc[:, 1][col], A.abc[:, 2][col], A.mn[:, 0][col], A.mn[:, 1][col])
-        self.sB = _Shape(B.abc[:, 0][col], B.abc[:, 1][col], B.abc[:, 2][col], B.mn[:, 0][col], B.mn[:, 1][col])
+        self.sA = _Shape(
+            A.abc[:, 0][col], A.abc[:, 1][col], A.abc[:, 2][col], A.mn[:, 0][col], A.mn[:, 1][col]
+        )
+        self.sB = _Shape(
+            B.abc[:, 0][col], B.abc[:, 1][col], B.abc[:, 2][col], B.mn[:, 0][col], B.mn[:, 1][col]
+        )
         RA, RB = rotation_matrix(A.q), rotation_matrix(B.q)
         self.RA = RA
         M = np.einsum("kji,kjl->kil", RB, RA)  # R_B^T R_A
@@ -321,6 +338,7 @@ class _Problem:
         self.M = [[M[:, i, j][col] for j in range(3)] for i in range(3)]
         self.o = [o[:, i][col] for i in range(3)]
         self.L = A.abc.max(axis=1)
+        self.noise = _NOISE_PER_EXPONENT * _EPS * B.mn.max(axis=1)
 
     def project(self, x, y, z):
         """Radial projection onto A's surface (exact: N_A is degree-1 homogeneous)."""
@@ -343,6 +361,7 @@ class _Problem:
         new.M = [[self.M[i][j][idx] for j in range(3)] for i in range(3)]
         new.o = [self.o[i][idx] for i in range(3)]
         new.L = self.L[idx]
+        new.noise = self.noise[idx]
         return new
 
 
@@ -371,11 +390,16 @@ def _evaluate_offsets(prob, p, t1, t2, h, oi, oj):
     return (x, y, z), prob.objective(x, y, z)
 
 
-_PI, _PJ = (arr.ravel().astype(np.float64) for arr in np.meshgrid(np.arange(-2, 3), np.arange(-2, 3), indexing="ij"))
+_PI, _PJ = (
+    arr.ravel().astype(np.float64) for arr in np.meshgrid(np.arange(-2, 3), np.arange(-2, 3), indexing="ij")
+)
 _PINTERIOR = (np.abs(_PI) <= 1) & (np.abs(_PJ) <= 1)
-# Polish stencil: centre, (+-1, 0), (+-2, 0), (0, +-1), (0, +-2), then the diagonals (1,1), (1,-1), (-1,1), (-1,-1).
+# Polish stencil: centre, (+-1, 0), (+-2, 0), (0, +-1), (0, +-2), then the diagonals (1, 1), (1, -1),
+# (-1, 1), (-1, -1).
 _QI = np.array([0, 1, -1, 2, -2, 0, 0, 0, 0, 1, 1, -1, -1], dtype=np.float64)
 _QJ = np.array([0, 0, 0, 0, 0, 1, -1, 2, -2, 1, -1, 1, -1], dtype=np.float64)
+# Line-search fractions of the polish step.
+_LS = np.array([1.0, 0.5, 0.25, 0.125])
 
 
 def _global_stage(prob: _Problem, grid: int) -> tuple[np.ndarray, np.ndarray]:
@@ -397,7 +421,12 @@ def _global_stage(prob: _Problem, grid: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _pattern_search(prob, p, f, h, max_rounds):
-    """Compass search on the surface (see module docstring); vectorised, finished pairs drop out."""
+    """Compass search on the surface (see module docstring); vectorised, finished pairs drop out.
+
+    Moves need a decrease beyond round-off (``8 max(m_B, n_B) eps |f|``), so the search does not random-walk on noise; a pair
+    is finished when its whole stencil is within round-off of the centre (the resolution limit of value
+    comparisons: h ~ sqrt(eps) of the size where the objective is quadratic, larger where it is flat) or
+    when ``h`` falls below ``1e-9 max(a, b, c)``."""
     h_min = _H_MIN * prob.L
     h_max = 4.0 * h
     active = np.arange(len(p))
@@ -405,30 +434,43 @@ def _pattern_search(prob, p, f, h, max_rounds):
         if active.size == 0:
             break
         sub = prob.take(active)
-        pa = p[active]
+        pa, fa = p[active], f[active]
         t1, t2 = _tangent_frame(sub, pa)
         (x, y, z), val = _evaluate_offsets(sub, pa, t1, t2, h[active], _PI, _PJ)
         k = np.argmin(val, axis=1)
         r = np.arange(len(k))
-        better = val[r, k] < f[active]  # the centre is node 12, but keep the stored value on exact ties
+        noise = sub.noise * np.abs(fa)
+        better = val[r, k] < fa - noise
         p[active[better]] = np.stack([x[r, k], y[r, k], z[r, k]], axis=1)[better]
         f[active[better]] = val[r, k][better]
         interior = _PINTERIOR[k] | ~better
         ha = h[active]
         ha = np.where(interior, 0.5 * ha, np.minimum(2.0 * ha, h_max[active]))
         h[active] = ha
-        active = active[ha >= h_min[active]]
+        flat = ~better & (val.max(axis=1) - val.min(axis=1) <= 2.0 * noise)
+        active = active[~flat & (ha >= h_min[active])]
     return p, f, h
 
 
-def _polish(prob, p, f, h, steps=2):
-    """Quadratic-model steps from a stencil of values (see module docstring): gradient by fourth-order central
-    differences (+-h, +-2h on each tangent axis; truncation O(h^4)), Hessian by second-order ones (it only
-    scales the step, so its O(h^2) error slows, but does not bias, the converged point)."""
-    hf = _H_FIT * prob.L
-    for _ in range(steps):
-        t1, t2 = _tangent_frame(prob, p)
-        _, v = _evaluate_offsets(prob, p, t1, t2, hf, _QI, _QJ)
+def _polish(prob, p, f, max_steps):
+    """Model-based descent from a stencil of objective *values* in tangent coordinates (see module docstring).
+
+    Gradient by fourth-order central differences (+-h, +-2h on each tangent axis; truncation O(h^4)),
+    Hessian by second-order ones (it only scales the step, so its O(h^2) error slows, but does not bias, the
+    converged point). The quadratic model's minimiser (steepest descent where the model is not convex) is
+    tried at step fractions 1, 1/2, 1/4, 1/8 and the best is kept if it lowers the objective; short steps
+    are kept within round-off of the objective, since below sqrt(eps) values alone cannot rank points.
+    This also finishes narrow curved valleys (edges of blocky particles lying along a face) in which the
+    compass search can stall far from the minimiser."""
+    hf_all = _H_FIT * prob.L
+    active = np.arange(len(p))
+    for _ in range(max_steps):
+        if active.size == 0:
+            break
+        sub = prob.take(active)
+        pa, fa, hf = p[active], f[active], hf_all[active]
+        t1, t2 = _tangent_frame(sub, pa)
+        _, v = _evaluate_offsets(sub, pa, t1, t2, hf, _QI, _QJ)
         f0 = v[:, 0]
         sp1, sm1, sp2, sm2, tp1, tm1, tp2, tm2 = (v[:, i] for i in range(1, 9))
         gs = (8.0 * (sp1 - sm1) - (sp2 - sm2)) / (12.0 * hf)
@@ -437,28 +479,44 @@ def _polish(prob, p, f, h, steps=2):
         htt = (tp1 - 2.0 * f0 + tm1) / hf**2
         hst = (v[:, 9] - v[:, 10] - v[:, 11] + v[:, 12]) / (4.0 * hf**2)
         det = hss * htt - hst * hst
-        ok = (hss > 0.0) & (det > 0.0)
-        det = np.where(ok, det, 1.0)
-        ds = -(htt * gs - hst * gt) / det
-        dt = -(hss * gt - hst * gs) / det
-        # The pattern search left the minimiser within ~2 h of p; a longer model step is not trusted.
-        ok &= np.hypot(ds, dt) <= 4.0 * np.maximum(h, hf)
-        ds, dt = np.where(ok, ds, 0.0), np.where(ok, dt, 0.0)
-        one = np.ones(1)
-        (x, y, z), fn = _evaluate_offsets(prob, p, ds[:, None] * t1, dt[:, None] * t2, np.ones(len(p)), one, one)
-        fn = fn[:, 0]
-        # Accept within round-off of the objective: below sqrt(eps) the model, not a value comparison, decides.
-        accept = ok & (fn <= f + 8.0 * _EPS * np.abs(f))
-        p[accept] = np.stack([x[:, 0], y[:, 0], z[:, 0]], axis=1)[accept]
-        f[accept] = fn[accept]
+        convex = (hss > 0.0) & (det > 0.0)
+        det = np.where(convex, det, 1.0)
+        ds = np.where(convex, -(htt * gs - hst * gt) / det, -gs)
+        dt = np.where(convex, -(hss * gt - hst * gs) / det, -gt)
+        length = np.hypot(ds, dt)
+        # Steepest-descent fallback: a step of 4 stencil spacings; any step: at most 0.1 max(a, b, c).
+        cap = np.where(convex, 0.1 * sub.L, 4.0 * hf)
+        scale = np.where(
+            convex, np.minimum(1.0, cap / np.maximum(length, _TINY)), cap / np.maximum(length, _TINY)
+        )
+        ds, dt, length = ds * scale, dt * scale, length * scale
+        (x, y, z), fn = _evaluate_offsets(
+            sub, pa, ds[:, None] * t1, dt[:, None] * t2, np.ones(len(pa)), _LS, _LS
+        )
+        # Long steps: the best fraction, if it lowers the objective beyond round-off. Short steps (the model's final ones): the
+        # full step, if it is within round-off of the objective -- there values cannot rank the fractions.
+        short = length <= 4.0 * hf
+        # The reference is the larger of the stored value and the fresh centre value: the stored one is the
+        # minimum of many noisy evaluations and so biased low by a few ulp.
+        full_ok = short & (fn[:, 0] <= np.maximum(fa, f0) + 2.0 * sub.noise * np.abs(fa))
+        k = np.where(full_ok, 0, np.argmin(fn, axis=1))
+        r = np.arange(len(k))
+        fk = fn[r, k]
+        accept = full_ok | (fk < fa - sub.noise * np.abs(fa))
+        idx = active[accept]
+        p[idx] = np.stack([x[r, k], y[r, k], z[r, k]], axis=1)[accept]
+        f[idx] = fk[accept]
+        # Finished: no acceptable step, or the accepted step is below the stencil's round-off resolution.
+        go_on = accept & (length * _LS[k] > 1.0e-7 * hf)
+        active = active[go_on]
     return p, f
 
 
 @dataclass(frozen=True)
 class DeepestPoint:
-    """Result of ``deepest_point``: ``p`` world point of A's surface [m] ``(K, 3)``, ``p_body`` the same in A's
-    body frame ``(K, 3)``, ``value`` = N_B(p) [-] ``(K,)``, ``normal`` A's outward unit normal at p (world)
-    ``(K, 3)``; float64."""
+    """Result of ``deepest_point``: ``p`` world point of A's surface [m] ``(K, 3)``, ``p_body`` the same in
+    A's body frame ``(K, 3)``, ``value`` = N_B(p) [-] ``(K,)``, ``normal`` A's outward unit normal at p
+    (world) ``(K, 3)``; float64."""
 
     p: np.ndarray
     p_body: np.ndarray
@@ -467,7 +525,7 @@ class DeepestPoint:
 
 
 def deepest_point(
-    A: Body, B: Body, grid: int = DEFAULT_GRID, max_rounds: int = 80, polish_steps: int = 3
+    A: Body, B: Body, grid: int = DEFAULT_GRID, max_rounds: int = 80, polish_steps: int = 12
 ) -> DeepestPoint:
     """Point of A's surface deepest inside B (minimiser of the gauge N_B over A's surface), batched.
 
@@ -476,7 +534,7 @@ def deepest_point(
         B: K posed particles whose gauge is minimised.
         grid: samples per cube-face edge in the global stage (``6 grid^2`` samples).
         max_rounds: cap on pattern-search rounds (convergence normally takes 20-30).
-        polish_steps: quadratic-interpolation polish steps.
+        polish_steps: cap on model-based polish steps (normally 2-4 are taken).
 
     Returns:
         ``DeepestPoint`` with float64 arrays over the batch.
@@ -491,7 +549,7 @@ def deepest_point(
         p, f = _global_stage(prob, grid)
         h = 2.0 * prob.L / grid  # sample spacing bound on the surface (radial projection contracts)
         p, f, h = _pattern_search(prob, p, f, h, max_rounds)
-        p, f = _polish(prob, p, f, np.maximum(h, _H_MIN * prob.L), polish_steps)
+        p, f = _polish(prob, p, f, polish_steps)
         p_body[sl] = p
         value[sl] = _root(f, prob.sB.n[:, 0])
         g = np.stack(prob.sA.grad(p[:, 0:1], p[:, 1:2], p[:, 2:3]), axis=-1)[:, 0, :]
@@ -528,11 +586,9 @@ def contact_geometry(
         ``(K,)`` = (p_a - p_b) . normal [m], > 0 when overlapping; ``in_contact`` ``(K,)`` bool,
         N_B(p_a) < 1; ``gauge_b_at_pa``, ``gauge_a_at_pb`` ``(K,)`` the minimised gauges.
     """
-    A = Body.make(xa, qa, abc_a, mn_a)
-    B = Body.make(xb, qb, abc_b, mn_b)
-    if len(A.x) != len(B.x):
-        A = Body.make(np.broadcast_to(A.x, B.x.shape), A.q, A.abc, A.mn)
-        B = Body.make(np.broadcast_to(B.x, A.x.shape), B.q, B.abc, B.mn)
+    K = max(np.atleast_2d(v).shape[0] for v in (xa, qa, abc_a, mn_a, xb, qb, abc_b, mn_b))
+    A = Body.make(xa, qa, abc_a, mn_a, K)
+    B = Body.make(xb, qb, abc_b, mn_b, K)
     da = deepest_point(A, B, grid=grid)
     db = deepest_point(B, A, grid=grid)
     nrm = da.normal - db.normal

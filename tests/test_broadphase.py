@@ -1,11 +1,11 @@
 # SPDX-License-Identifier: Apache-2.0
 """Broad phase (``kernels/broadphase.py``, ``sqwarp.contacts.PairList``) against float64 brute force.
 
-Pair criterion: ``|x_i - x_j| < r_i + r_j + skin``, decided on the device in float32. The reference is the exact
-O(N^2) test in float64 on the same float32 inputs. The two can disagree only for pairs whose distance lies within
-float32 round-off of the cut-off (relative error a few 1e-7), so every comparison treats pairs with
-``|d - cut| <= 1e-5 cut`` as "either way" (a band 30x wider than the round-off) and requires exact agreement for
-all others; the random configurations below have at most a handful of such pairs, usually none.
+Pair criterion: ``|x_i - x_j| < r_i + r_j + skin``, decided on the device in float32. The reference is the
+exact O(N^2) test in float64 on the same float32 inputs. The two can disagree only for pairs whose distance
+lies within float32 round-off of the cut-off (relative error a few 1e-7), so each comparison treats pairs with
+``|d - cut| <= 1e-5 cut`` as "either way" (a band 30x wider than the round-off) and requires exact agreement
+for all others; the random configurations below have at most a handful of such pairs, usually none.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import warp as wp
+from sqwarp.kernels.broadphase import OBB_EPS, launch_exclusive_scan, obb_overlap, scan_scratch
 
 from sqwarp.contacts import PairList, gather_pair_data
-from sqwarp.kernels.broadphase import OBB_EPS, obb_overlap
 
 # Relative half-width of the band of borderline distances (see the module docstring).
 BAND = 1.0e-5
@@ -24,7 +24,7 @@ BAND = 1.0e-5
 # ---------------------------------------------------------------------------------------------- references
 
 
-def brute_force_pairs(x: np.ndarray, r: np.ndarray, skin: float) -> tuple[set, set]:
+def brute_force_pairs(x: np.ndarray, r: np.ndarray, skin: float) -> tuple[set, ...]:
     """float64 O(N^2) reference: (pairs clearly inside the cut-off, pairs inside cut-off + band)."""
     x64 = x.astype(np.float64)
     r64 = r.astype(np.float64)
@@ -33,7 +33,9 @@ def brute_force_pairs(x: np.ndarray, r: np.ndarray, skin: float) -> tuple[set, s
     upper = np.triu(np.ones_like(d, dtype=bool), 1)
     strict = np.nonzero(upper & (d < cut * (1.0 - BAND)))
     loose = np.nonzero(upper & (d < cut * (1.0 + BAND)))
-    return set(zip(*(a.tolist() for a in strict))), set(zip(*(a.tolist() for a in loose)))
+    return set(zip(*(a.tolist() for a in strict), strict=True)), set(
+        zip(*(a.tolist() for a in loose), strict=True)
+    )
 
 
 def assert_pairs_match(pairs: np.ndarray, strict: set, loose: set) -> None:
@@ -88,6 +90,20 @@ def expected_remap(old_pairs: np.ndarray, new_pairs: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------- pair list
+
+
+@pytest.mark.parametrize("n", [1, 1000, 1024, 1025, 70_001, 1024 * 1024 + 5])
+def test_exclusive_scan(device, n):
+    """Reference: numpy's exclusive cumulative sum (int64, exact). The tiled scan is integer arithmetic, so
+    agreement is exact; sizes cover one partial tile, exact tile multiples, and one, two and three levels of
+    tile sums (three above 1024^2)."""
+    rng = np.random.default_rng(n)
+    counts = rng.integers(0, 40, n).astype(np.int32)
+    src = wp.array(counts, dtype=wp.int32, device=device)
+    dst = wp.full(n, -7, dtype=wp.int32, device=device)
+    launch_exclusive_scan(src, dst, scan_scratch(n, device))
+    ref = np.concatenate([[0], np.cumsum(counts.astype(np.int64))[:-1]])
+    np.testing.assert_array_equal(dst.numpy(), ref)
 
 
 @pytest.mark.parametrize("case", ["dense_pack", "aliased_clusters"])
@@ -169,7 +185,7 @@ def test_overflow_grow_and_rollback(device):
     snap = [wp.clone(a) for a in pl.persistent_arrays()]
     xa.assign(x_sparse)
     pl.build(xa, ra, r_max)
-    for a, s in zip(pl.persistent_arrays(), snap):
+    for a, s in zip(pl.persistent_arrays(), snap, strict=True):
         wp.copy(a, s)
     np.testing.assert_array_equal(pl.pairs_numpy(), pairs)
     pl.grow(min_capacity=2 * pl.capacity)
@@ -267,10 +283,12 @@ def test_displacement_check(device):
 
 
 def test_deterministic(device):
-    """Reference: the list itself. Rebuilding (same object, and a fresh object) must give bit-identical
-    pair_i, pair_j, row_start and counts; on a GPU also identical to the CPU build (sorted rows, no atomics).
-    The configuration is checked to have no pair in the borderline band, where float32 evaluation order
-    (e.g. FMA contraction on the GPU) could legitimately differ."""
+    """Reference: the list itself, and the sorted float64 brute-force list. Rebuilding (same object, and a
+    fresh object) must give bit-identical pair_i, pair_j, row_start and counts. The stored order is
+    canonical (row-major, j ascending; no atomics), so on every device the list must equal the sorted
+    brute-force list, which makes CPU and GPU lists identical without running both in one process. The
+    configuration is checked to have no pair in the borderline band, where float32 evaluation order (e.g.
+    FMA contraction on the GPU) could legitimately differ."""
     rng = np.random.default_rng(2)
     x, r = make_pack(rng, 800, offset=(3.0, -1.0, 0.5))
     skin = 0.1
@@ -287,11 +305,12 @@ def test_deterministic(device):
         wp.array(r, dtype=wp.float32, device=device),
         float(r.max()),
     )
-    devices = [device] if device == "cpu" else [device, "cpu"]
-    others = [arrays(pl)] + [arrays(build_list(x, r, skin, d, capacity=4 * len(strict))) for d in devices]
-    for other in others:
-        for a, b in zip(first, other):
+    again = arrays(pl)
+    fresh = arrays(build_list(x, r, skin, device, capacity=4 * len(strict)))
+    for other in (again, fresh):
+        for a, b in zip(first, other, strict=True):
             np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(pl.pairs_numpy(), np.array(sorted(strict), dtype=np.int32))
     np.testing.assert_array_equal(pl.remap.numpy()[: len(strict)], np.arange(len(strict)))
 
 
@@ -469,7 +488,7 @@ def test_obb_overlap_matches_sat_and_sampling(device):
 
 
 def superquadric_F(p: np.ndarray, abc: np.ndarray, mn: np.ndarray) -> np.ndarray:
-    """Inside-outside function F = ((|x|/a)^m + (|y|/b)^m)^(n/m) + (|z|/c)^n - 1 (body frame; F <= 0 inside)."""
+    """Inside-outside function F = ((|x|/a)^m + (|y|/b)^m)^(n/m) + (|z|/c)^n - 1 (body frame, <= 0 inside)."""
     q = np.abs(p) / abc[:, None, :]
     m, n = mn[:, 0:1], mn[:, 1:2]
     return (q[..., 0] ** m + q[..., 1] ** m) ** (n / m) + q[..., 2] ** n - 1.0

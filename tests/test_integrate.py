@@ -15,8 +15,8 @@ import math
 import numpy as np
 import pytest
 import warp as wp
-
 from sqwarp.kernels.integrate import ENERGY_NAMES, compute_energies, energies, integrate_particles
+
 from sqwarp.model import Model
 from sqwarp.shapes import Superquadric
 from sqwarp.state import State
@@ -56,7 +56,8 @@ def make_model(device: str, mass, inertia, gravity=(0.0, 0.0, 0.0), lock_rotatio
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of quaternions (..., 4) in (x, y, z, w) order, normalised first, float64."""
+    """Rotation matrices (..., 3, 3) of quaternions (..., 4) in (x, y, z, w) order (normalised first),
+    float64."""
     q = np.asarray(q, np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = np.moveaxis(q, -1, 0)
@@ -157,9 +158,9 @@ def test_free_fall_matches_exact_discrete_solution(device):
     """Symplectic Euler under constant g has the exact discrete solution ``v_k = v0 + k dt g``,
     ``x_k = x0 + k dt v0 + dt^2 g k (k + 1) / 2`` (reference in float64 from the same float32 inputs).
 
-    Tolerance from float32 round-off: each step rounds ``dt g`` and ``v + dt g`` (at most ``U32 (|v| + dt |g|)``
-    each component) and ``dt v`` and ``x + dt v`` (``U32 (|x| + dt |v|)``); summing over K steps, with the
-    velocity errors integrated by ``x``, gives ``|dv_K| <= K U32 (v_max + dt g_max)`` and
+    Tolerance from float32 round-off: each step rounds ``dt g`` and ``v + dt g`` (at most
+    ``U32 (|v| + dt |g|)`` per component) and ``dt v`` and ``x + dt v`` (``U32 (|x| + dt |v|)``). Summed over
+    K steps, with the velocity errors integrated by ``x``: ``|dv_K| <= K U32 (v_max + dt g_max)`` and
     ``|dx_K| <= K U32 (x_max + dt v_max) + dt U32 (v_max + dt g_max) K (K + 1) / 2``. ``dt = 2^-10`` is exact.
     """
     rng = np.random.default_rng(1)
@@ -187,16 +188,16 @@ def test_free_fall_matches_exact_discrete_solution(device):
 
 
 def test_constant_force_and_torque_kick(device):
-    """A constant force gives ``v_K = v0 + K dt (f / m + g)``; a constant world torque changes the world angular
-    momentum by exactly ``K dt tau``, because every sub-flow of the rotor splitting leaves ``L_w = R L_b``
-    unchanged (reference: this identity, and for the sphere, whose free rotation keeps ``w`` constant, also
-    ``w_K = w0 + K dt tau / I``). Two bodies: a sphere-like isotropic one and an asymmetric one (1, 2, 3).
+    """A constant force gives ``v_K = v0 + K dt (f / m + g)``; a constant world torque changes the world
+    angular momentum by exactly ``K dt tau``, because every sub-flow of the rotor splitting leaves
+    ``L_w = R L_b`` unchanged (reference: this identity; for the sphere, whose free rotation keeps ``w``
+    constant, also ``w_K = w0 + K dt tau / I``). Two bodies: an isotropic one and an asymmetric one (1, 2, 3).
 
     Tolerances from float32 round-off: velocity ``K U32 (v_max + dt a_max)`` (as in the free-fall test, with
-    ``a = f/m + g``); angular momentum: each step stores ``w`` and ``q`` rounded (the update itself is float64),
-    which changes ``L_w`` by at most about ``U32 |L| I_max / I_min`` from ``w`` and ``2 U32 |L| I_max / I_min``
-    from ``q``; so ``|dL_w| <= 4 K U32 L_max I_max / I_min`` (worst case, errors assumed to add linearly).
-    The accumulators must read zero after each step.
+    ``a = f/m + g``). Angular momentum: the update is float64, but each step stores ``w`` and ``q`` rounded,
+    which changes ``L_w`` by at most about ``U32 |L| I_max / I_min`` (from ``w``) plus
+    ``2 U32 |L| I_max / I_min`` (from ``q``); so ``|dL_w| <= 4 K U32 L_max I_max / I_min`` (worst case, errors
+    adding linearly). The accumulators must read zero after the steps.
     """
     K, dt = 500, 1.0e-3
     mass = np.array([2.0, 3.0])
@@ -217,7 +218,6 @@ def test_constant_force_and_torque_kick(device):
     torque = np.array([[0.01, 0.02, -0.03], [-0.02, 0.01, 0.005]], np.float32)
     f_arr = wp.array(force, dtype=wp.vec3, device=device)
     t_arr = wp.array(torque, dtype=wp.vec3, device=device)
-    L_max = 0.0
     for _ in range(K):
         wp.copy(state.f, f_arr)
         wp.copy(state.t, t_arr)
@@ -242,12 +242,14 @@ def test_constant_force_and_torque_kick(device):
 
 
 def test_rotation_matches_rk4_and_is_second_order(device):
-    """Orientation and angular velocity of a torque-free asymmetric body after 1 s, against a float64 RK4
-    integration of ``dq/dt = (w, 0) q / 2``, ``w = R I^-1 R^T L_w`` at a 100x smaller step (its error,
-    O(h^4), is negligible). This fixes the signs of the splitting (a wrong sign in either the ``q`` or the
-    ``L_b`` sub-flow gives an O(1) error). The splitting is second order, so halving dt must divide the error
-    by 4: accepted ratio 3..5 (the O(dt^3) remainder at |w| dt <= 0.04 shifts it by at most a few per cent;
-    float32 round-off, ~1e-7 per step, is far below the errors, ~1e-4).
+    """Orientation and angular velocity of a torque-free asymmetric body after 2 s, against a float64 RK4
+    integration of ``dq/dt = (w, 0) q / 2``, ``w = R I^-1 R^T L_w`` at a step of 2.5e-4 s (its error,
+    O((|w| h)^4) ~ 1e-13, is negligible). This fixes the signs of the splitting (a wrong sign in either the
+    ``q`` or the ``L_b`` sub-flow gives an O(1) error). The splitting is second order, so halving dt must
+    divide the error by 4: accepted ratio 3.5..4.5 (the O(dt^4) remainder at |w| dt <= 0.07 shifts it by well
+    under a per cent; the float32 storage round-off, ~1e-7 per step and ~1e-6 after 80 steps, against errors
+    of ~1e-4 and ~3e-5, by a few per cent). Absolute level: ``C (|w| dt)^2 |w| t`` with C of order one (taken
+    as 1).
     """
     inertia = np.array([1.0, 2.0, 3.0]) * 1e-3
     model = make_model(device, [1.0], inertia[None])
@@ -255,21 +257,25 @@ def test_rotation_matches_rk4_and_is_second_order(device):
     q0 = random_quats(rng, 1)
     wb0 = np.array([1.0, 0.6, -0.8])  # body frame, well away from any principal axis
     w0 = quat_to_matrix(q0[0]) @ wb0
-    t_end = 1.0
+    t_end = 2.0
     errs = []
-    for dt in (0.02, 0.01):
+    q_ref = w_ref = None
+    for dt in (0.05, 0.025):
         state = State(1, device=device)
         state.set_from_numpy(np.zeros((1, 3)), q=q0, w=w0[None])
         s0 = read(state)
         for _ in range(int(round(t_end / dt))):
             integrate_particles(model, state, dt)
         s = read(state)
-        q_ref, w_ref = rk4_rigid_body(s0["q"][0], s0["w"][0], inertia.astype(np.float32), t_end, dt / 100)
-        angle = 2.0 * math.acos(min(1.0, abs(float(q_ref @ s["q"][0]))))
+        if q_ref is None:
+            q_ref, w_ref = rk4_rigid_body(s0["q"][0], s0["w"][0], inertia.astype(np.float32), t_end, 2.5e-4)
+        # rotation angle of q_ref^-1 q, via atan2 (acos of the dot product loses small angles to round-off)
+        q_rel = quat_mul(q_ref * np.array([-1.0, -1.0, -1.0, 1.0]), s["q"][0] / np.linalg.norm(s["q"][0]))
+        angle = 2.0 * math.atan2(np.linalg.norm(q_rel[:3]), abs(q_rel[3]))
         errs.append(max(angle, np.linalg.norm(s["w"][0] - w_ref) / np.linalg.norm(w_ref)))
-    # absolute level: C (|w| dt)^2 |w| t with C of order one; |w| ~ 1.4 rad/s
-    assert errs[1] < 1e-3
-    assert 3.0 <= errs[0] / errs[1] <= 5.0, errs
+    w_norm = float(np.linalg.norm(wb0))
+    assert errs[0] <= (w_norm * 0.05) ** 2 * w_norm * t_end
+    assert 3.5 <= errs[0] / errs[1] <= 4.5, errs
 
 
 @pytest.mark.slow
@@ -284,7 +290,7 @@ def test_torque_free_dzhanibekov(device):
     required 1e-4 covers both. The flip period of the discrete flow is that of a modified Hamiltonian
     ``H + O(dt^2)``, so its relative error is ``C (|w| dt)^2`` amplified near the separatrix by
     ``1 / (delta ln(1/delta))`` with ``delta = |L^2 - 2 E I2| / L^2`` the relative distance to it (the period
-    grows like ``ln(1/delta)``); with C = 10 and delta ~ 1e-2 that is ~5e-3.
+    grows like ``ln(1/delta)``); with C of order one (taken as 1) and delta ~ 4e-3 that is ~1e-3.
     """
     inertia = np.array([1.0, 2.0, 3.0]) * 1e-6
     model = make_model(device, [1.0e-3], inertia[None])
@@ -339,7 +345,7 @@ def test_torque_free_dzhanibekov(device):
     Lb = inertia * wb0
     delta = abs(Lb @ Lb - 2 * E0 * inertia[1]) / (Lb @ Lb)
     h = np.linalg.norm(wb0) * dt
-    tol = 10.0 * h**2 / (delta * math.log(1.0 / delta))
+    tol = h**2 / (delta * math.log(1.0 / delta))
     assert abs(half_num / half_ref - 1) <= tol, (half_num, half_ref, tol)
 
 
@@ -384,7 +390,9 @@ def test_lock_rotation(device):
         lock_model.gravity = model.gravity
         state = State(n, device=device)
         q0 = random_quats(rng, n)
-        state.set_from_numpy(rng.uniform(-1, 1, (n, 3)), q=q0, v=rng.uniform(-1, 1, (n, 3)), w=[[5, 0, 1], [0, 2, 3]])
+        state.set_from_numpy(
+            rng.uniform(-1, 1, (n, 3)), q=q0, v=rng.uniform(-1, 1, (n, 3)), w=[[5, 0, 1], [0, 2, 3]]
+        )
         s0 = read(state)
         q_bits = state.q.numpy().copy()
         for _ in range(K):
@@ -410,8 +418,8 @@ def test_compute_energies_against_numpy(device):
     """``compute_energies`` on random states of 200 particles against a float64 numpy evaluation from the same
     float32 arrays. Both evaluate every term in float64; only the summation order differs (atomic adds), so
     the difference is bounded by ``N U64 sum |terms|`` per entry (standard bound for recursive summation).
-    Also: ``out`` is zeroed (a second call gives the same, not double), entry 4 is 0, and ``energies``
-    returns the same numbers with the derived totals.
+    Also: ``out`` is zeroed (the second of two calls is checked, a missing zeroing would double it), entry 4
+    is 0, and ``energies`` returns the same numbers (same bound) with the derived totals.
     """
     rng = np.random.default_rng(7)
     n = 200
@@ -421,7 +429,10 @@ def test_compute_energies_against_numpy(device):
     model = make_model(device, mass, inertia, gravity=g)
     state = State(n, device=device)
     state.set_from_numpy(
-        rng.uniform(-2, 2, (n, 3)), q=random_quats(rng, n), v=rng.normal(size=(n, 3)), w=rng.normal(size=(n, 3)) * 10
+        rng.uniform(-2, 2, (n, 3)),
+        q=random_quats(rng, n),
+        v=rng.normal(size=(n, 3)),
+        w=rng.normal(size=(n, 3)) * 10,
     )
     diss = rng.uniform(0.0, 1e-3, n)
     state.dissipated.assign(diss)
@@ -441,16 +452,15 @@ def test_compute_energies_against_numpy(device):
         0.5 * np.sum(I * wb**2, axis=1),
         state.dissipated.numpy(),
     ]
-    for k, tk in enumerate(terms):
-        # the quaternion is normalised by the reference but not by the kernel: |q|^2 - 1 <= 2 U32 also counts
-        tol = n * U64 * np.abs(tk).sum() + (4 * U32 * np.abs(tk).sum() if k == 2 else 0.0)
-        assert abs(e[k] - tk.sum()) <= tol, (k, e[k], tk.sum())
-    assert e[4] == 0.0
     d = energies(model, state)
-    for k, name in enumerate(ENERGY_NAMES):
-        assert d[name] == e[k]
-    assert d["mechanical"] == pytest.approx(e[0] + e[1] + e[2], rel=1e-15)
-    assert d["total"] == pytest.approx(e[0] + e[1] + e[2] + e[3], rel=1e-15)
+    tols = [n * U64 * np.abs(tk).sum() for tk in terms]
+    for k, tk in enumerate(terms):
+        assert abs(e[k] - tk.sum()) <= tols[k], (k, e[k], tk.sum())
+        # the order of the atomic adds can differ between launches on a GPU, hence not bit equality
+        assert abs(d[ENERGY_NAMES[k]] - tk.sum()) <= tols[k]
+    assert e[4] == 0.0 and d["reserved"] == 0.0
+    assert d["mechanical"] == d["potential"] + d["kinetic_translational"] + d["kinetic_rotational"]
+    assert d["total"] == d["mechanical"] + d["dissipated"]
 
 
 def test_graph_capture_matches_eager(device):
@@ -463,7 +473,9 @@ def test_graph_capture_matches_eager(device):
     n = 32
     model = make_model(device, rng.uniform(0.5, 2, n), rng.uniform(0.1, 1, (n, 3)), gravity=(0, 0, -9.81))
     a = State(n, device=device)
-    a.set_from_numpy(rng.normal(size=(n, 3)), q=random_quats(rng, n), v=rng.normal(size=(n, 3)), w=rng.normal(size=(n, 3)))
+    a.set_from_numpy(
+        rng.normal(size=(n, 3)), q=random_quats(rng, n), v=rng.normal(size=(n, 3)), w=rng.normal(size=(n, 3))
+    )
     b = a.clone()
     out_a = wp.zeros(5, dtype=wp.float64, device=device)
     out_b = wp.zeros(5, dtype=wp.float64, device=device)

@@ -1,0 +1,138 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Throughput benchmark: particle-steps/s of a dense, settled superquadric pack in a box.
+
+For each shape and particle count: build a lattice of particles (Jin et al. material: d_eq 3.17 mm,
+rho 2500, E 1 MPa, e 0.5, mu 0.5, dt 1e-5 s) in a box about as wide as it is deep, let it settle for
+``--settle-steps`` steps, then time ``--steps`` further steps (synchronised, after a warm-up block; graph-captured
+blocks on CUDA). Writes one JSON per case to ``--out`` and prints a table.
+
+    python bench/throughput.py --device cpu --n 1000 --shapes A1-B2 A1-B5
+    python bench/throughput.py --device cuda --n 10000 100000 1000000 --shapes A1-B2 A1-B5 A3-B2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import re
+import time
+
+import numpy as np
+import warp as wp
+
+
+def parse_shape(tag: str) -> tuple[float, float]:
+    """'A1-B2' -> (A, B); 'A0.333-B2' accepted."""
+    m = re.fullmatch(r"A([0-9.]+)-B([0-9.]+)", tag)
+    if not m:
+        raise SystemExit(f"bad shape tag {tag!r}; expected like A1-B2")
+    return float(m.group(1)), float(m.group(2))
+
+
+def build_case(A: float, B: float, n: int, device: str, *, d_eq: float = 3.17e-3, seed: int = 0):
+    """A model, state and solver for ``n`` particles on a lattice in a box (floor + 4 side walls)."""
+    from sqwarp.model import Material, Model
+    from sqwarp.scene.packing import box_walls, lattice_pack
+    from sqwarp.shapes import Superquadric
+    from sqwarp.solver import Solver
+    from sqwarp.state import State
+
+    shape = Superquadric.from_aspect(A, B, d_eq)
+    spacing = 2.04 * shape.bounding_radius
+    side = max(2, int(math.ceil((n / 2.0) ** (1.0 / 3.0))))  # footprint side in particles; height ~ 2 sides
+    L = side * spacing
+    H = (int(math.ceil(n / side**2)) + 1) * spacing
+    lo, hi = (0.0, 0.0, 0.0), (L, L, H)
+    rng = np.random.default_rng(seed)
+    x, q = lattice_pack(shape, lo, hi, count=n, rng=rng, orientation="random", spacing_factor=1.02)
+    mat = Material(density=2500.0, youngs_modulus=1.0e6, poisson_ratio=0.2, restitution=0.5, friction=0.5)
+    model = Model.from_shapes([shape] * n, material=mat, device=device, walls=box_walls(lo, hi))
+    state = State(n, device)
+    state.set_from_numpy(x, q)
+    solver = Solver(model, 1.0e-5, check_interval=100)
+    return model, state, solver
+
+
+def run_case(tag: str, n: int, device: str, steps: int, settle_steps: int) -> dict:
+    A, B = parse_shape(tag)
+    model, state, solver = build_case(A, B, n, device)
+    t0 = time.perf_counter()
+    solver.simulate(state, settle_steps)  # settling (includes compilation and the first graph capture)
+    wp.synchronize_device(device)
+    t_settle = time.perf_counter() - t0
+    solver.simulate(state, solver.check_interval)  # warm-up block
+    wp.synchronize_device(device)
+    st0 = solver.contacts.stats.numpy().copy()
+    rb0 = int(solver.pairs.rebuild_count.numpy()[0])
+    t0 = time.perf_counter()
+    solver.simulate(state, steps)
+    wp.synchronize_device(device)
+    wall = time.perf_counter() - t0
+    status = solver.contacts.status.numpy()
+    count = int(min(solver.pairs.pair_count.numpy()[0], solver.pairs.capacity))
+    contact = status[:count] == 1
+    iters = solver.contacts.iterations.numpy()[:count]
+    st1 = solver.contacts.stats.numpy()
+    solves = max(1, int(contact.sum()) * steps)
+    dev = wp.get_device(device)
+    mem = None
+    if dev.is_cuda:
+        mem = int(wp.get_mempool_used_mem_high(dev)) if hasattr(wp, "get_mempool_used_mem_high") else None
+    return {
+        "case": tag,
+        "device": device,
+        "device_name": dev.name,
+        "warp_version": wp.__version__,
+        "precision": "float32",
+        "N": n,
+        "steps": steps,
+        "wall_time_s": wall,
+        "steps_per_s": steps / wall,
+        "particle_steps_per_s": n * steps / wall,
+        "settle_steps": settle_steps,
+        "settle_wall_time_s": t_settle,
+        "contacts_per_particle": 2.0 * float(contact.sum()) / n,
+        "candidate_pairs_per_particle": count / n,
+        "mean_newton_iterations_per_contact": float(iters[contact].mean()) if contact.any() else 0.0,
+        "fallback_rate": float(st1[1] - st0[1]) / solves,
+        "failure_rate": float(st1[0] - st0[0]) / solves,
+        "pair_list_rebuilds": int(solver.pairs.rebuild_count.numpy()[0]) - rb0,
+        "peak_device_memory_bytes_per_particle": (mem / n) if mem else None,
+        "graph_capture": bool(solver.use_graph),
+        "host": platform.node(),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cuda:0" if wp.is_cuda_available() else "cpu")
+    ap.add_argument("--n", type=int, nargs="+", default=[1000])
+    ap.add_argument("--shapes", nargs="+", default=["A1-B2", "A1-B5"])
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--settle-steps", type=int, default=2000)
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    args = ap.parse_args()
+    wp.config.quiet = True
+    wp.init()
+    os.makedirs(args.out, exist_ok=True)
+    rows = []
+    for n in args.n:
+        for tag in args.shapes:
+            r = run_case(tag, n, args.device, args.steps, args.settle_steps)
+            rows.append(r)
+            name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}.json"
+            with open(os.path.join(args.out, name), "w") as fh:
+                json.dump(r, fh, indent=2)
+            print(
+                f"{r['device_name']:>24s} {tag:>8s} N={n:>8d}  {r['particle_steps_per_s']:.3e} particle-steps/s  "
+                f"{r['steps_per_s']:.1f} steps/s  Z={r['contacts_per_particle']:.2f}  "
+                f"iters={r['mean_newton_iterations_per_contact']:.2f}  fail={r['failure_rate']:.1e}",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""TOML run configurations (installed as ``sqwarp.configs`` so that ``sqwarp demo`` finds its config)."""

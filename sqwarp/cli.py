@@ -1,0 +1,107 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Command line: ``sqwarp demo | run | render``.
+
+Exit status: 0 on success, 2 on bad input (invalid config, non-empty output directory, unknown device), 1 when
+the simulation failed (non-finite state; the last checkpoint is kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from importlib import resources
+from pathlib import Path
+
+
+def demo_config_text() -> str:
+    """The embedded demo configuration (``configs/demo.toml``, installed as ``sqwarp.configs``)."""
+    return resources.files("sqwarp.configs").joinpath("demo.toml").read_text()
+
+
+def _parser() -> argparse.ArgumentParser:
+    import sqwarp
+
+    p = argparse.ArgumentParser(prog="sqwarp", description="Superquadric DEM in NVIDIA Warp")
+    p.add_argument("--version", action="version", version=f"sqwarp {sqwarp.__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="small column collapse (minutes on a 2-core CPU) with every output and PNGs")
+    d.add_argument("--out", default="runs/demo", help="run directory (default runs/demo)")
+    d.add_argument("--device", default=None, help="Warp device: cpu, cuda, cuda:0 (default cuda:0 if present)")
+    d.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
+    d.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
+    d.add_argument("--quiet", action="store_true", help="no progress line")
+
+    r = sub.add_parser("run", help="one simulation from a TOML config")
+    r.add_argument("config", help="TOML configuration file")
+    r.add_argument("--out", default=None, help="run directory (default runs/<run.name>)")
+    r.add_argument("--device", default=None, help="Warp device: cpu, cuda, cuda:0 (default cuda:0 if present)")
+    r.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
+    r.add_argument("--quiet", action="store_true", help="no progress line")
+
+    g = sub.add_parser("render", help="velocity-contour snapshots and time-series plots (PNG) of a run")
+    g.add_argument("run_dir", help="run directory (with result.h5)")
+    g.add_argument("--times", type=float, nargs="*", default=None, help="snapshot times [s] (default: config)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``sqwarp`` console script."""
+    args = _parser().parse_args(argv)
+    from sqwarp.config import ConfigError
+    from sqwarp.runner import RunDirError
+
+    try:
+        if args.command == "render":
+            from sqwarp.render import render_run
+
+            paths = render_run(args.run_dir, times=args.times)
+            for pth in paths:
+                print(pth)
+            return 0
+        from sqwarp.runner import run
+        from sqwarp.solver import SimulationError
+
+        if args.command == "demo":
+            cfg_src = demo_config_text()
+            out = args.out
+        else:
+            cfg_src = args.config
+            out = args.out
+        try:
+            res = run(
+                cfg_src,
+                out=out,
+                device=args.device,
+                resume=args.resume,
+                overwrite=args.overwrite,
+                progress=not args.quiet,
+            )
+        except SimulationError as exc:
+            print(f"sqwarp: simulation failed: {exc}", file=sys.stderr)
+            return 1
+        m = res.metrics
+        if "runout_distance" in m:
+            print(
+                f"L_f = {m['runout_distance']:.4f} m (layers: {m['runout_distance_layers']:.4f} m), "
+                f"H_f = {m['deposit_height']:.4f} m, (L_f - L_i)/L_i = {m['normalized_runout']:.3f}, "
+                f"H_f/H_i = {m['normalized_height']:.3f}"
+            )
+        print(f"run directory: {res.out}  ({res.summary['run']['wall_time_s']:.1f} s on {res.summary['run']['device']})")
+        if args.command == "demo":
+            from sqwarp.render import render_run
+
+            for pth in render_run(res.out):
+                print(pth)
+        return 0
+    except (ConfigError, RunDirError, FileNotFoundError) as exc:
+        print(f"sqwarp: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = ["main", "demo_config_text", "Path"]

@@ -1,0 +1,527 @@
+# SPDX-License-Identifier: Apache-2.0
+"""HDF5 files of a run: ``result.h5`` (:class:`ResultWriter`), ``checkpoint.h5`` and ``prepared.h5``.
+
+Layout of ``result.h5`` (the user-facing contract, ``interfaces.md``):
+
+- ``/particles/semi_axes`` (N, 3) [m], ``exponents`` (N, 2), ``mass`` (N,) [kg], ``inertia`` (N, 3) [kg m^2];
+- ``/frames/time`` (T,) float64 [s], ``position`` (T, N, 3), ``quaternion`` (T, N, 4) (x, y, z, w),
+  ``velocity`` (T, N, 3) [m/s], ``angular_velocity`` (T, N, 3) [rad/s, world frame], float32;
+- ``/series/<name>`` (S,) float64 (int64 for counts), one sample per :meth:`ResultWriter.append_series`;
+- ``/metrics`` attributes; file attributes ``sqwarp_version``, ``warp_version``, ``device``, ``config``.
+
+Crash safety: the file is written with HDF5's default (earliest) file-format bounds on purpose. With
+``libver="latest"`` (superblock v3) HDF5 marks the file "open for write" and a killed writer leaves a file that
+cannot be reopened without ``h5clear``; with the default superblock a file flushed with ``H5Fflush`` stays
+readable after ``SIGKILL`` (tested in ``tests/test_io.py``). Readers of a file that is still being written (e.g.
+``sqwarp render`` on a running run) should use :func:`open_result`, which disables HDF5 file locking.
+
+Checkpoints and prepared columns are replaced atomically (written to ``path + ".tmp"``, fsynced, then
+``os.replace``), so a crash never leaves a half-written checkpoint in place of the previous one.
+
+h5py is imported inside the functions, so ``import sqwarp.io.h5`` needs only NumPy.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+#: Time-series names every ``result.h5`` has (``interfaces.md``).
+REQUIRED_SERIES: tuple[str, ...] = (
+    "time",
+    "potential_energy",
+    "kinetic_energy_translational",
+    "kinetic_energy_rotational",
+    "dissipated_energy",
+    "contact_count",
+    "coordination_number",
+    "mean_normal_force",
+    "max_overlap_ratio",
+    "newton_failures",
+)
+#: Required file attributes.
+REQUIRED_ATTRS: tuple[str, ...] = ("sqwarp_version", "warp_version", "device", "config")
+#: Per-particle constants under ``/particles`` and their trailing shapes.
+PARTICLE_FIELDS: dict[str, tuple[int, ...]] = {
+    "semi_axes": (3,),
+    "exponents": (2,),
+    "mass": (),
+    "inertia": (3,),
+}
+#: Per-frame per-particle datasets under ``/frames`` and their trailing (component) shapes.
+FRAME_FIELDS: dict[str, tuple[int, ...]] = {
+    "position": (3,),
+    "quaternion": (4,),
+    "velocity": (3,),
+    "angular_velocity": (3,),
+}
+
+_INT_SERIES_SUFFIXES = ("_count", "_failures", "_fallbacks")
+_COMPRESSION = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
+_SERIES_CHUNK = 1024
+# Target bytes of one /frames chunk: several small frames per chunk compress better, one large frame per
+# chunk keeps appends cheap (a chunk is rewritten whenever a frame lands in it).
+_FRAME_CHUNK_BYTES = 1 << 18
+_CHECKPOINT_FORMAT = "sqwarp-checkpoint-1"
+_PREPARED_FORMAT = "sqwarp-prepared-1"
+
+
+def _series_dtype(name: str) -> np.dtype:
+    """int64 for counters (names ending in ``_count``, ``_failures``, ``_fallbacks``), else float64."""
+    return np.dtype(np.int64) if name.endswith(_INT_SERIES_SUFFIXES) else np.dtype(np.float64)
+
+
+def _attr_value(v: Any) -> Any:
+    """A value h5py can store as an attribute: numpy scalars to Python scalars, None to NaN, str as is."""
+    if v is None:
+        return float("nan")
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, (str, bytes, bool, int, float, np.ndarray)):
+        return v
+    if isinstance(v, (list, tuple)):
+        return np.asarray(v)
+    return str(v)
+
+
+def _json_default(o: Any) -> Any:
+    """JSON encoder fallback for numpy scalars and arrays and paths (meta dicts of checkpoints)."""
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"checkpoint meta value of type {type(o).__name__} is not JSON-serialisable")
+
+
+def open_result(path: str | os.PathLike):
+    """Open a ``result.h5`` read-only, also while a run is still writing it (HDF5 file locking off).
+
+    Args:
+        path: The file.
+
+    Returns:
+        An open ``h5py.File`` (use it as a context manager).
+    """
+    import h5py
+
+    return h5py.File(path, "r", locking=False)
+
+
+class ResultWriter:
+    """Incremental writer of ``result.h5`` (see the module docstring for the layout).
+
+    Args:
+        path: Output file.
+        particles: Per-particle constants: ``semi_axes`` (N, 3) [m], ``exponents`` (N, 2), ``mass`` (N,) [kg],
+            ``inertia`` (N, 3) [kg m^2] (principal, body frame). Stored as float64. Optional with
+            ``mode="a"`` on an existing file (then, if given, checked against the stored ones).
+        attrs: File attributes; ``sqwarp_version``, ``warp_version``, ``device`` and ``config`` (resolved config,
+            TOML text) are required when a new file is created. Further keys are stored too.
+        series_names: Names of the ``/series`` datasets (sequence of names, or mapping name -> dtype). The
+            required names (:data:`REQUIRED_SERIES`) are always included. Default dtypes: int64 for names ending
+            in ``_count``, ``_failures`` or ``_fallbacks``, float64 otherwise.
+        mode: ``"w"`` create (truncating an existing file), ``"a"`` append to an existing file (resume; it is
+            created as with ``"w"`` if missing).
+        series_flush_every: Flush the file after every this many :meth:`append_series` calls (frames, metrics
+            and group arrays always flush).
+
+    Raises:
+        ValueError: inconsistent particle arrays, missing required attributes, an existing file with a
+            different particle count, or an unknown mode.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        particles: Mapping[str, np.ndarray] | None = None,
+        attrs: Mapping[str, Any] | None = None,
+        series_names: Iterable[str] | Mapping[str, Any] = REQUIRED_SERIES,
+        mode: str = "w",
+        series_flush_every: int = 1,
+    ) -> None:
+        import h5py
+
+        if mode not in ("w", "a"):
+            raise ValueError(f"mode must be 'w' or 'a', got {mode!r}")
+        self.path = Path(path)
+        self._series_flush_every = max(1, int(series_flush_every))
+        self._series_pending = 0
+        if isinstance(series_names, Mapping):
+            names = {str(k): np.dtype(v) for k, v in series_names.items()}
+        else:
+            names = {str(k): _series_dtype(str(k)) for k in series_names}
+        for k in REQUIRED_SERIES:
+            names.setdefault(k, _series_dtype(k))
+        self._series_dtypes = names
+
+        create = mode == "w" or not self.path.exists()
+        if create:
+            if particles is None:
+                raise ValueError("particles (semi_axes, exponents, mass, inertia) are required for a new file")
+            missing = [k for k in REQUIRED_ATTRS if k not in (attrs or {})]
+            if missing:
+                raise ValueError(f"result.h5 attributes missing: {', '.join(missing)}")
+        parts = self._check_particles(particles) if particles is not None else None
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        # default libver on purpose: see the module docstring (crash safety)
+        self._f = h5py.File(self.path, "w" if create else "r+")
+        f = self._f
+        try:
+            for k, v in (attrs or {}).items():
+                f.attrs[k] = _attr_value(v)
+            if create:
+                self.n_particles = len(parts["mass"])
+                g = f.create_group("particles")
+                for k, a in parts.items():
+                    g.create_dataset(k, data=a)
+                self._create_frames(f.create_group("frames"))
+                f.create_group("series")
+            else:
+                self.n_particles = int(f["particles/mass"].shape[0])
+                if parts is not None:
+                    if len(parts["mass"]) != self.n_particles:
+                        raise ValueError(
+                            f"{self.path} holds {self.n_particles} particles, the given constants "
+                            f"{len(parts['mass'])}"
+                        )
+                    for k, a in parts.items():
+                        if not np.array_equal(f["particles"][k][...], a):
+                            raise ValueError(f"{self.path}: /particles/{k} differs from the given constants")
+                if "frames" not in f:
+                    self._create_frames(f.create_group("frames"))
+                f.require_group("series")
+            self._ensure_series()
+            f.flush()
+        except Exception:
+            f.close()
+            raise
+
+    # ------------------------------------------------------------------ set-up helpers
+    @staticmethod
+    def _check_particles(particles: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = {}
+        n = None
+        for k, tail in PARTICLE_FIELDS.items():
+            if k not in particles:
+                raise ValueError(f"particles[{k!r}] is required")
+            a = np.asarray(particles[k], dtype=np.float64)
+            if a.ndim != 1 + len(tail) or a.shape[1:] != tail:
+                raise ValueError(f"particles[{k!r}] must have shape (N, {', '.join(map(str, tail))}), got {a.shape}")
+            n = a.shape[0] if n is None else n
+            if a.shape[0] != n:
+                raise ValueError(f"particles[{k!r}] has {a.shape[0]} rows, expected {n}")
+            out[k] = a
+        return out
+
+    def _create_frames(self, g) -> None:
+        n = self.n_particles
+        g.create_dataset("time", shape=(0,), maxshape=(None,), chunks=(_SERIES_CHUNK,), dtype=np.float64)
+        for k, tail in FRAME_FIELDS.items():
+            frame_bytes = max(1, n) * int(np.prod(tail)) * 4
+            per_chunk = int(np.clip(_FRAME_CHUNK_BYTES // frame_bytes, 1, 64))
+            g.create_dataset(
+                k,
+                shape=(0, n, *tail),
+                maxshape=(None, n, *tail),
+                chunks=(per_chunk, max(1, n), *tail),
+                dtype=np.float32,
+                **_COMPRESSION,
+            )
+
+    def _ensure_series(self) -> None:
+        """Create missing /series datasets, padded to the current length (NaN, or -1 for counters)."""
+        g = self._f["series"]
+        length = int(g["time"].shape[0]) if "time" in g else 0
+        for k, dt in self._series_dtypes.items():
+            if k in g:
+                continue
+            d = g.create_dataset(k, shape=(length,), maxshape=(None,), chunks=(_SERIES_CHUNK,), dtype=dt)
+            if length:
+                d[...] = -1 if dt.kind == "i" else np.nan
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def frame_count(self) -> int:
+        """Number of frames T written so far."""
+        return int(self._f["frames/time"].shape[0])
+
+    @property
+    def series_count(self) -> int:
+        """Number of series samples S written so far."""
+        return int(self._f["series/time"].shape[0])
+
+    @property
+    def file(self):
+        """The underlying open ``h5py.File`` (for extras not covered by the methods)."""
+        return self._f
+
+    # ------------------------------------------------------------------ writing
+    def append_frame(self, time: float, x: np.ndarray, q: np.ndarray, v: np.ndarray, w: np.ndarray) -> None:
+        """Append one frame and flush the file.
+
+        Args:
+            time: Simulation time [s].
+            x: Positions (N, 3) [m]. q: Quaternions (N, 4), (x, y, z, w). v: Velocities (N, 3) [m/s].
+            w: Angular velocities (N, 3) [rad/s], world frame. Any float dtype; stored as float32.
+
+        Raises:
+            ValueError: an array has the wrong shape.
+        """
+        n = self.n_particles
+        data = {}
+        for (k, tail), a in zip(FRAME_FIELDS.items(), (x, q, v, w)):
+            a = np.asarray(a, dtype=np.float32)
+            if a.shape != (n, *tail):
+                raise ValueError(f"frame {k} must have shape {(n, *tail)}, got {a.shape}")
+            data[k] = a
+        g = self._f["frames"]
+        t = self.frame_count
+        for k, a in data.items():
+            g[k].resize(t + 1, axis=0)
+            g[k][t] = a
+        # time last: a reader that sees frame t in /frames/time also sees its data
+        g["time"].resize((t + 1,))
+        g["time"][t] = float(time)
+        self._f.flush()
+        self._series_pending = 0
+
+    def append_series(self, sample: Mapping[str, Any]) -> None:
+        """Append one time-series sample (one value per series name).
+
+        Args:
+            sample: ``{name: scalar}`` with exactly the registered series names (``time`` [s] included).
+
+        Raises:
+            KeyError: a registered name is missing, or an unregistered name is given.
+        """
+        missing = [k for k in self._series_dtypes if k not in sample]
+        unknown = [k for k in sample if k not in self._series_dtypes]
+        if missing or unknown:
+            raise KeyError(f"series sample: missing {missing}, not registered {unknown}")
+        g = self._f["series"]
+        s = self.series_count
+        for k in sorted(self._series_dtypes, key=lambda n: n == "time"):  # time last, as for frames
+            d = g[k]
+            d.resize((s + 1,))
+            d[s] = np.asarray(sample[k]).astype(d.dtype)
+        self._series_pending += 1
+        if self._series_pending >= self._series_flush_every:
+            self.flush()
+
+    def truncate_after(self, time: float, *, atol: float = 0.0) -> None:
+        """Drop the frames and series samples with time > ``time + atol`` (resume from a checkpoint at ``time``).
+
+        Assumes non-decreasing times (as written by a run). Also trims /series datasets left longer than
+        ``/series/time`` by an interrupted :meth:`append_series`.
+
+        Args:
+            time: Keep samples at or before this time [s].
+            atol: Absolute tolerance [s] for the comparison.
+        """
+        limit = float(time) + float(atol)
+        for grp, fields in (("frames", ("time", *FRAME_FIELDS)), ("series", None)):
+            g = self._f[grp]
+            tt = g["time"][...]
+            keep = int(np.searchsorted(tt, limit, side="right"))
+            for k in fields if fields is not None else list(g):
+                if g[k].shape[0] > keep:
+                    g[k].resize(keep, axis=0)
+        self.flush()
+
+    def write_metrics(self, metrics: Mapping[str, Any]) -> None:
+        """Set attributes of group ``/metrics`` (created if missing) and flush.
+
+        Args:
+            metrics: ``{name: value}``; scalars, strings or small arrays (None is stored as NaN).
+        """
+        g = self._f.require_group("metrics")
+        for k, v in metrics.items():
+            g.attrs[k] = _attr_value(v)
+        self.flush()
+
+    def write_group_arrays(
+        self, group: str, arrays: Mapping[str, np.ndarray], attrs: Mapping[str, Any] | None = None
+    ) -> None:
+        """Write (or replace) datasets in ``group`` (e.g. ``"orientation_histogram"`` or ``"fields/velocity"``).
+
+        Args:
+            group: Group path, relative to the file root (created if missing).
+            arrays: ``{name: array}``; stored with their dtype, gzip-compressed when larger than 1 KiB.
+            attrs: Optional attributes of the group.
+        """
+        g = self._f.require_group(group)
+        for k, a in arrays.items():
+            a = np.asarray(a)
+            if k in g:
+                del g[k]
+            kw = _COMPRESSION if a.ndim > 0 and a.nbytes > 1024 else {}
+            g.create_dataset(k, data=a, **kw)
+        for k, v in (attrs or {}).items():
+            g.attrs[k] = _attr_value(v)
+        self.flush()
+
+    def flush(self) -> None:
+        """Flush HDF5 buffers to disk (the file is then readable as of this point even if the process dies)."""
+        self._f.flush()
+        self._series_pending = 0
+
+    def close(self) -> None:
+        """Flush and close the file (idempotent)."""
+        if self._f.id.valid:
+            self._f.flush()
+            self._f.close()
+
+    def __enter__(self) -> ResultWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------- atomic array files
+def _write_arrays_atomic(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], attrs: Mapping[str, Any]):
+    """Write ``arrays`` (keys may contain "/" for groups) and ``attrs`` to ``path`` via tmp + fsync + replace."""
+    import h5py
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with h5py.File(tmp, "w") as f:
+            for k, a in arrays.items():
+                # no compression / conversion: the round trip must be bit-exact and fast
+                f.create_dataset(k, data=np.asarray(a))
+            for k, v in attrs.items():
+                f.attrs[k] = v
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    try:  # make the rename itself durable; not possible on every platform / file system
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+
+
+def _read_arrays(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    import h5py
+
+    arrays: dict[str, np.ndarray] = {}
+    with h5py.File(path, "r") as f:
+
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                arrays[name] = obj[()] if obj.shape == () else obj[...]
+
+        f.visititems(visit)
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    for k, a in arrays.items():
+        if not isinstance(a, np.ndarray):
+            arrays[k] = np.asarray(a)
+    return arrays, attrs
+
+
+def write_checkpoint(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> None:
+    """Write a checkpoint atomically (``path + ".tmp"``, fsync, ``os.replace``).
+
+    Args:
+        path: Output file (``checkpoint.h5``).
+        arrays: ``{name: array}``, stored bit-exactly with their dtypes and shapes ("/" in a name makes groups).
+        meta: JSON-serialisable values (numpy scalars/arrays are converted), stored as one JSON string attribute.
+
+    Raises:
+        TypeError: a meta value is not JSON-serialisable.
+    """
+    text = json.dumps(dict(meta), default=_json_default)
+    _write_arrays_atomic(path, arrays, {"format": _CHECKPOINT_FORMAT, "meta": text})
+
+
+def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Read a file written by :func:`write_checkpoint`.
+
+    Returns:
+        ``(arrays, meta)``: the arrays exactly as written, and the meta dict (JSON round trip: tuples come back
+        as lists).
+    """
+    arrays, attrs = _read_arrays(path)
+    return arrays, json.loads(attrs.get("meta", "{}"))
+
+
+class PreparedColumn(NamedTuple):
+    """A prepared (deposited) column as read by :func:`read_prepared`; arrays as written (usually float32)."""
+
+    x: np.ndarray  #: centres (N, 3) [m]
+    q: np.ndarray  #: quaternions (N, 4), (x, y, z, w)
+    v: np.ndarray  #: velocities (N, 3) [m/s]
+    w: np.ndarray  #: angular velocities (N, 3) [rad/s], world frame
+    semi_axes: np.ndarray  #: (N, 3) [m]
+    exponents: np.ndarray  #: (N, 2) (m, n)
+    meta: dict  #: JSON-serialisable information (deposition report, config, ...)
+
+
+_PREPARED_SHAPES = {"x": 3, "q": 4, "v": 3, "w": 3, "semi_axes": 3, "exponents": 2}
+
+
+def write_prepared(
+    path: str | os.PathLike,
+    x: np.ndarray,
+    q: np.ndarray,
+    v: np.ndarray,
+    w: np.ndarray,
+    semi_axes: np.ndarray,
+    exponents: np.ndarray,
+    meta: Mapping[str, Any] | None = None,
+) -> None:
+    """Write a prepared (deposited) column atomically, arrays bit-exact with their dtypes.
+
+    Args:
+        path: Output file (``prepared.h5``).
+        x: (N, 3) [m]. q: (N, 4) (x, y, z, w). v: (N, 3) [m/s]. w: (N, 3) [rad/s]. semi_axes: (N, 3) [m].
+        exponents: (N, 2). meta: JSON-serialisable dict.
+
+    Raises:
+        ValueError: an array has the wrong shape.
+    """
+    arrays = {}
+    n = None
+    for k, a in zip(_PREPARED_SHAPES, (x, q, v, w, semi_axes, exponents)):
+        a = np.asarray(a)
+        n = a.shape[0] if n is None and a.ndim == 2 else n
+        if a.shape != (n, _PREPARED_SHAPES[k]):
+            raise ValueError(f"prepared {k} must have shape (N, {_PREPARED_SHAPES[k]}), got {a.shape}")
+        arrays[k] = a
+    text = json.dumps(dict(meta or {}), default=_json_default)
+    _write_arrays_atomic(path, arrays, {"format": _PREPARED_FORMAT, "meta": text})
+
+
+def read_prepared(path: str | os.PathLike) -> PreparedColumn:
+    """Read a file written by :func:`write_prepared`.
+
+    Returns:
+        :class:`PreparedColumn` (a NamedTuple: ``x, q, v, w, semi_axes, exponents, meta``).
+
+    Raises:
+        ValueError: the file is not a prepared column.
+    """
+    arrays, attrs = _read_arrays(path)
+    if attrs.get("format") != _PREPARED_FORMAT:
+        raise ValueError(f"{path} is not a prepared column (format {attrs.get('format')!r})")
+    return PreparedColumn(**{k: arrays[k] for k in _PREPARED_SHAPES}, meta=json.loads(attrs.get("meta", "{}")))

@@ -1,0 +1,446 @@
+# SPDX-License-Identifier: Apache-2.0
+"""One simulation from a config to a run directory: deposition, gate removal, collapse to rest, series, frames,
+checkpoints, metrics and the summary (the Python face of ``sqwarp run``).
+
+Rest criterion: after ``rest.min_time`` the run stops when the kinetic energy (translational + rotational) of
+the deposit, the largest connected component of the contact network, falls below ``rest.ke_ratio`` times the
+column's initial potential energy. Particles that detached from the front (isolated spheres roll for ever on a
+frictional floor without rolling resistance) are not part of the deposit and do not keep the run going. Otherwise
+the run ends at ``time.end_time``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sqwarp.config import Config, ConfigError, column_shape, load_config, particle_shapes
+
+SERIES_NAMES = (
+    "time",
+    "potential_energy",
+    "kinetic_energy_translational",
+    "kinetic_energy_rotational",
+    "dissipated_energy",
+    "elastic_energy",
+    "contact_count",
+    "wall_contact_count",
+    "coordination_number",
+    "mean_normal_force",
+    "max_overlap_ratio",
+    "newton_failures",
+    "newton_fallbacks",
+    "deposit_kinetic_energy",
+)
+
+
+class RunDirError(ValueError):
+    """The output directory exists and is not empty (and neither resume nor overwrite was asked for)."""
+
+
+@dataclass
+class RunResult:
+    """What :func:`run` returns: the run directory, the summary dict and the final metrics."""
+
+    out: Path
+    summary: dict
+    metrics: dict
+
+
+def default_device() -> str:
+    """``cuda:0`` when a CUDA device is present, else ``cpu``."""
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    return "cuda:0" if wp.is_cuda_available() else "cpu"
+
+
+def prepare_out_dir(out: str | Path, *, resume: bool, overwrite: bool) -> Path:
+    """Check (and create) the run directory. An existing non-empty directory is an error unless ``resume``
+    (continue from its checkpoint) or ``overwrite`` (delete it first)."""
+    p = Path(out)
+    if p.exists() and any(p.iterdir()):
+        if resume:
+            if not (p / "checkpoint.h5").exists():
+                raise RunDirError(f"--resume: {p} has no checkpoint.h5 to resume from")
+            return p
+        if not overwrite:
+            raise RunDirError(f"output directory {p} exists and is not empty; use --resume or --overwrite")
+        shutil.rmtree(p)
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def _schedule(cfg: Config) -> dict[str, int]:
+    dt = cfg.sections["time"]["dt"]
+    out = cfg.sections["output"]
+    ns = max(1, int(round(out["series_interval"] / dt)))
+    ci = cfg.sections["solver"]["check_interval"]
+    block = max(d for d in range(1, min(ci, ns) + 1) if ns % d == 0)
+    nf = ns * max(1, int(round(out["frame_interval"] / dt / ns)))
+    nc = ns * max(1, int(round(out["checkpoint_interval"] / dt / ns)))
+    n_end = int(math.ceil(cfg.sections["time"]["end_time"] / dt))
+    render = sorted({ns * int(round(t / dt / ns)) for t in out["render_times"]})
+    return {"series": ns, "frame": nf, "checkpoint": nc, "block": block, "end": n_end, "render": render}
+
+
+def _build_collapse(cfg: Config, device: str, x, q, v, w, capacity: int | None = None):
+    from sqwarp.model import Model, PlaneWall
+    from sqwarp.scene.column import column_walls, material_from_config
+    from sqwarp.solver import Solver
+    from sqwarp.state import State
+
+    if cfg.particles:
+        shapes = particle_shapes(cfg)
+        Lx, Ly, Lz = cfg.sections["domain"]["size"]
+        walls = [
+            PlaneWall(point=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), name="floor"),
+            PlaneWall(point=(0.0, 0.0, 0.0), normal=(1.0, 0.0, 0.0), name="x_lo"),
+            PlaneWall(point=(Lx, 0.0, 0.0), normal=(-1.0, 0.0, 0.0), name="x_hi"),
+            PlaneWall(point=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), name="y_lo"),
+            PlaneWall(point=(0.0, Ly, 0.0), normal=(0.0, -1.0, 0.0), name="y_hi"),
+            PlaneWall(point=(0.0, 0.0, Lz), normal=(0.0, 0.0, -1.0), name="top"),
+        ]
+    else:
+        shapes = [column_shape(cfg)] * len(x)
+        walls = column_walls(cfg)
+    model = Model.from_shapes(
+        shapes,
+        material=material_from_config(cfg),
+        device=device,
+        gravity=cfg.sections["domain"]["gravity"],
+        walls=walls,
+    )
+    state = State(len(shapes), device)
+    state.set_from_numpy(x, q, v, w)
+    sol = cfg.sections["solver"]
+    solver = Solver(
+        model,
+        cfg.sections["time"]["dt"],
+        skin=sol["skin_factor"] * model.max_bounding_radius,
+        check_interval=sol["check_interval"],
+        capacity=capacity,
+    )
+    return model, state, solver
+
+
+def _sample(solver, state, model, semi_min: np.ndarray, diag0: tuple[int, int]) -> tuple[dict, np.ndarray, dict]:
+    """One /series sample and the current contact pairs (host)."""
+    from sqwarp.kernels.integrate import energies
+    from sqwarp.metrics import deposit_mask
+
+    e = energies(model, state)
+    cnt = int(min(solver.pairs.pair_count.numpy()[0], solver.pairs.capacity))
+    c = solver.contacts
+    status = c.status.numpy()[:cnt]
+    touching = status == 1
+    pi = solver.pairs.pair_i.numpy()[:cnt][touching]
+    pj = solver.pairs.pair_j.numpy()[:cnt][touching]
+    fn = c.normal_force.numpy()[:cnt][touching]
+    ov = c.overlap.numpy()[:cnt][touching]
+    el = float(np.sum(c.elastic_energy.numpy()[:cnt][touching], dtype=np.float64))
+    wall_c = solver.walls.contact.numpy()
+    el += float(np.sum(solver.walls.elastic.numpy()[wall_c == 1], dtype=np.float64))
+    n = model.particle_count
+    K = int(touching.sum())
+    pairs = np.stack([pi, pj], axis=1) if K else np.zeros((0, 2), np.int64)
+    dep = deposit_mask(n, pairs)
+    v = state.v.numpy().astype(np.float64)
+    wv = state.w.numpy().astype(np.float64)
+    m = model.mass.numpy().astype(np.float64)
+    inertia = model.inertia.numpy().astype(np.float64)
+    # rotational KE of the deposit: 1/2 w . (R I R^T w) evaluated per particle in the body frame
+    from sqwarp.config import _quat_matrices
+
+    R = _quat_matrices(state.q.numpy().astype(np.float64))
+    wb = np.einsum("nji,nj->ni", R, wv)
+    ke_p = 0.5 * m * np.sum(v * v, axis=1) + 0.5 * np.sum(inertia * wb * wb, axis=1)
+    d = solver.diagnostics
+    sample = {
+        "time": state.time,
+        "potential_energy": e["potential"],
+        "kinetic_energy_translational": e["kinetic_translational"],
+        "kinetic_energy_rotational": e["kinetic_rotational"],
+        "dissipated_energy": e["dissipated"],
+        "elastic_energy": el,
+        "contact_count": K,
+        "wall_contact_count": int(wall_c.sum()),
+        "coordination_number": 2.0 * K / max(n, 1),
+        "mean_normal_force": float(np.mean(fn)) if K else 0.0,
+        "max_overlap_ratio": float(np.max(ov / np.minimum(semi_min[pi], semi_min[pj]))) if K else 0.0,
+        "newton_failures": d.narrow_failures - diag0[0],
+        "newton_fallbacks": d.narrow_fallbacks - diag0[1],
+        "deposit_kinetic_energy": float(np.sum(ke_p[dep])),
+    }
+    return sample, pairs, {"fn": fn}
+
+
+def _final_metrics(cfg: Config, model, state, pairs: np.ndarray, E_p0: float, prep_report: dict) -> dict:
+    from sqwarp import metrics as M
+
+    x = state.x.numpy().astype(np.float64)
+    q = state.q.numpy().astype(np.float64)
+    semi = model.semi_axes.numpy().astype(np.float64)
+    expo = model.exponents.numpy().astype(np.float64)
+    ext = M.axis_extents(q, semi, expo)
+    n = model.particle_count
+    dep = M.deposit_mask(n, pairs)
+    out: dict = {"particle_count": n, "deposit_particle_count": int(dep.sum())}
+    if cfg.particles:
+        return out
+    col = cfg.sections["column"]
+    shape = column_shape(cfg)
+    d_eq = cfg.sections["shape"]["d_eq"]
+    Ly = cfg.sections["domain"]["size"][1]
+    Lf_net = M.runout_network(x, ext, dep)
+    Lf_lay = M.runout_layers(x, ext, dep, d_eq)
+    Hf = M.deposit_height(x, ext, dep, d_eq=d_eq, width=Ly)
+    Li = col["length"]
+    Hi = float(prep_report.get("column_top", col["height"]))
+    out.update(
+        {
+            "runout_distance": Lf_net,
+            "runout_distance_network": Lf_net,
+            "runout_distance_layers": Lf_lay,
+            "deposit_height": Hf,
+            "initial_length": Li,
+            "initial_height": Hi,
+            "packing_fraction_initial": float(prep_report.get("packing_fraction", float("nan"))),
+            "initial_potential_energy": E_p0,
+            "shape_volume": shape.volume,
+        }
+    )
+    out.update(M.normalized(Lf_net, Hf, Li, Hi))
+    return out
+
+
+def run(
+    config: str | Path | dict | Config,
+    out: str | Path | None = None,
+    device: str | None = None,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> RunResult:
+    """Run one simulation and write its run directory (see ``interfaces.md``: result.h5, summary.json, vtk/,
+    checkpoint.h5; rendering is separate, :func:`sqwarp.render.render_run`).
+
+    Args:
+        config: a TOML path, TOML text, a dict or a validated :class:`Config`.
+        out: run directory; default ``runs/<run.name>``.
+        device: Warp device; default ``cuda:0`` when present, else ``cpu``.
+        resume: continue from ``out/checkpoint.h5``.
+        overwrite: delete an existing ``out`` first.
+        progress: show a progress line on stderr.
+
+    Raises:
+        ConfigError: invalid configuration (nothing is written).
+        RunDirError: ``out`` exists and is not empty.
+        SimulationError: the state became non-finite (the last checkpoint is kept).
+    """
+    cfg = config if isinstance(config, Config) else load_config(config)  # bad input stops here
+    outp_req = Path(out) if out is not None else Path("runs") / cfg.sections["run"]["name"]
+    if outp_req.exists() and any(outp_req.iterdir()) and not (resume or overwrite):
+        raise RunDirError(f"output directory {outp_req} exists and is not empty; use --resume or --overwrite")
+
+    import warp as wp
+
+    import sqwarp
+    from sqwarp.io.h5 import ResultWriter, read_checkpoint, write_checkpoint, write_prepared
+    from sqwarp.io.vtk import VtkSeries
+    from sqwarp.progress import Progress
+    from sqwarp.scene.column import GATE, deposit
+
+    device = device or default_device()
+    wp.config.quiet = True
+    wp.init()
+    try:
+        wp.get_device(device)
+    except Exception as exc:  # an unknown device name is bad input too
+        raise ConfigError("--device", f"unknown Warp device {device!r}: {exc}") from None
+    outp = prepare_out_dir(outp_req, resume=resume, overwrite=overwrite)
+    t_wall0 = time.perf_counter()
+    bar = Progress(enabled=progress)
+    sched = _schedule(cfg)
+    dt = cfg.sections["time"]["dt"]
+    ck_path = outp / "checkpoint.h5"
+    resuming = resume and ck_path.exists()
+
+    # ---- preparation (deposition) or explicit particles
+    if resuming:
+        arrays, meta = read_checkpoint(ck_path)
+        prep_report = meta["prep_report"]
+        x = arrays["x"]
+        model, state, solver = _build_collapse(
+            cfg, device, x, arrays["q"], arrays["v"], arrays["w"], capacity=int(meta["capacity"])
+        )
+        for a, name in zip(solver._persistent_arrays(state), meta["persistent_names"]):
+            a.assign(arrays[name])
+        solver._built = True
+        solver.diagnostics.narrow_failures = int(meta["narrow_failures"])
+        solver.diagnostics.narrow_fallbacks = int(meta["narrow_fallbacks"])
+        state.time = float(meta["time"])
+        step = int(meta["step"])
+        E_p0 = float(meta["E_p0"])
+        if not cfg.particles:
+            gate_removed = True
+    else:
+        if cfg.particles:
+            ps = cfg.particles
+            x = np.array([p.position for p in ps])
+            q = np.array([p.quaternion for p in ps])
+            v = np.array([p.velocity for p in ps])
+            w = np.array([p.angular_velocity for p in ps])
+            prep_report = {"particle_count": len(ps)}
+        else:
+            prep_path = outp / "prepared.h5"
+
+            def dep_progress(stage, t, t_max, ratio):
+                bar.update("deposition", t, t_max, int(t / dt), f"{stage}: KE/PE = {ratio:.1e}")
+
+            prep = deposit(cfg, device, progress=dep_progress)
+            bar.done()
+            x, q, v, w = prep.x, prep.q, prep.v, prep.w
+            prep_report = prep.report
+            write_prepared(
+                prep_path, x, q, v, w,
+                np.tile([column_shape(cfg).a, column_shape(cfg).b, column_shape(cfg).c], (len(x), 1)),
+                np.tile([column_shape(cfg).m, column_shape(cfg).n], (len(x), 1)),
+                {"report": json.dumps(prep_report), "config": cfg.to_toml()},
+            )
+        model, state, solver = _build_collapse(cfg, device, x, q, v, w)
+        step = 0
+        state.time = 0.0
+        if not cfg.particles:
+            gate_removed = True
+            col = cfg.sections["column"]
+            if col["gate"] == "delete":
+                solver.set_wall_active(GATE, False)
+            else:
+                solver.set_wall_velocity(GATE, (0.0, 0.0, col["gate_speed"]))
+        from sqwarp.kernels.integrate import energies
+
+        E_p0 = energies(model, state)["potential"]
+    _ = gate_removed if not cfg.particles else None
+    solver.check_interval = sched["block"]
+    semi = model.semi_axes.numpy()
+    semi_min = semi.min(axis=1).astype(np.float64)
+
+    attrs = {
+        "sqwarp_version": sqwarp.__version__,
+        "warp_version": wp.__version__,
+        "device": wp.get_device(device).name,
+        "config": cfg.to_toml(),
+    }
+    writer = ResultWriter(
+        outp / "result.h5",
+        particles={
+            "semi_axes": semi,
+            "exponents": model.exponents.numpy(),
+            "mass": model.mass.numpy(),
+            "inertia": model.inertia.numpy(),
+        },
+        attrs=attrs,
+        series_names=SERIES_NAMES,
+        mode="a" if resuming else "w",
+    )
+    vtk = VtkSeries(outp / "vtk", resume=resuming) if cfg.sections["output"]["vtk"] else None
+    if resuming:
+        writer.truncate_after(state.time)
+        if vtk is not None:
+            vtk.truncate_after(state.time)
+
+    def write_frame():
+        xs, qs, vs, ws = (a.numpy() for a in (state.x, state.q, state.v, state.w))
+        writer.append_frame(state.time, xs, qs, vs, ws)
+        if vtk is not None:
+            vtk.write(state.time, xs, qs, semi, model.exponents.numpy(), vs, ws,
+                      meshes=cfg.sections["output"]["vtk_meshes"])
+
+    def checkpoint():
+        names = [f"p{k}" for k in range(len(solver._persistent_arrays(state)))]
+        arrays = {nm: a.numpy() for nm, a in zip(names, solver._persistent_arrays(state))}
+        arrays.update({"x": state.x.numpy(), "q": state.q.numpy(), "v": state.v.numpy(), "w": state.w.numpy()})
+        meta = {
+            "time": state.time,
+            "step": step,
+            "capacity": solver.pairs.capacity,
+            "persistent_names": names,
+            "narrow_failures": solver.diagnostics.narrow_failures,
+            "narrow_fallbacks": solver.diagnostics.narrow_fallbacks,
+            "E_p0": E_p0,
+            "prep_report": prep_report,
+        }
+        write_checkpoint(ck_path, arrays, meta)
+
+    diag0 = (solver.diagnostics.narrow_failures, solver.diagnostics.narrow_fallbacks)
+    if not resuming:
+        s, pairs, _ = _sample(solver, state, model, semi_min, diag0)
+        writer.append_series(s)
+        write_frame()
+        checkpoint()
+    rest = cfg.sections["rest"]
+    stopped = "end_time"
+    pairs = np.zeros((0, 2), np.int64)
+    t_end = sched["end"] * dt
+    while step < sched["end"]:
+        n = min(sched["series"], sched["end"] - step)
+        solver.simulate(state, n)
+        step += n
+        state.time = step * dt  # exact multiple of dt (the solver accumulates in floating point)
+        diag = (solver.diagnostics.narrow_failures, solver.diagnostics.narrow_fallbacks)
+        s, pairs, _ = _sample(solver, state, model, semi_min, diag0)
+        diag0 = diag
+        writer.append_series(s)
+        if step % sched["frame"] == 0 or step in sched["render"]:
+            write_frame()
+        bar.update("collapse" if not cfg.particles else "run", state.time, t_end, step,
+                   f"Z = {s['coordination_number']:.2f}")
+        if step % sched["checkpoint"] == 0:
+            checkpoint()
+        if (
+            not cfg.particles
+            and state.time >= rest["min_time"]
+            and s["deposit_kinetic_energy"] < rest["ke_ratio"] * max(E_p0, 1e-300)
+        ):
+            stopped = "rest"
+            break
+    bar.done()
+    if step % sched["frame"] != 0:
+        write_frame()
+    checkpoint()
+    metrics = _final_metrics(cfg, model, state, pairs, E_p0, prep_report)
+    writer.write_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
+    writer.close()
+    summary = {
+        "metrics": metrics,
+        "stop_reason": stopped,
+        "run": {
+            "sqwarp_version": sqwarp.__version__,
+            "warp_version": wp.__version__,
+            "device": wp.get_device(device).name,
+            "wall_time_s": time.perf_counter() - t_wall0,
+            "steps": step,
+            "simulated_time_s": state.time,
+            "particle_count": model.particle_count,
+            "narrow_failures": solver.diagnostics.narrow_failures,
+            "narrow_fallbacks": solver.diagnostics.narrow_fallbacks,
+            "pair_list_rollbacks": solver.diagnostics.rollbacks,
+            "resumed": bool(resuming),
+        },
+        "preparation": prep_report,
+        "config": cfg.to_dict(),
+    }
+    tmp = outp / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, default=float))
+    os.replace(tmp, outp / "summary.json")
+    return RunResult(out=outp, summary=summary, metrics=metrics)

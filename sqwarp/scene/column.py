@@ -1,0 +1,204 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The granular column of Jin et al.: walls and gate, deposition (the paper's three-stage sample preparation)
+and gate removal.
+
+Deposition (``deposit``), as the paper does it:
+
+1. generate non-overlapping particles on a lattice left of the gate, up to ``column.fill_factor`` x the target
+   height, with random or prescribed long-axis orientation (rotation about y from the +x axis);
+2. lock rotation, set particle and wall friction to 0, settle to equilibrium;
+3. trim: delete particles whose top is above the target height ``column.height``; settle again (still locked,
+   frictionless);
+4. unlock rotation, set friction to its run value, settle to equilibrium.
+
+"Equilibrium": the kinetic energy (translational + rotational) over the potential energy above the floor is
+below ``deposition.ke_ratio`` after at least ``deposition.min_time``, or the stage reached
+``deposition.max_time`` (reported as ``converged = False``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from sqwarp.config import Config, column_shape
+from sqwarp.model import Material, Model, PlaneWall
+
+GATE = 5
+"""Index of the gate in the wall list of a column scene."""
+WALL_NAMES = ("floor", "x_lo", "x_hi", "y_lo", "y_hi", "gate")
+
+
+def material_from_config(cfg: Config) -> Material:
+    """The :class:`Material` of a run."""
+    m = cfg.sections["material"]
+    return Material(
+        density=m["density"],
+        youngs_modulus=m["youngs_modulus"],
+        poisson_ratio=m["poisson_ratio"],
+        restitution=m["restitution"],
+        friction=m["friction"],
+        wall_friction=m["wall_friction"],
+        wall_restitution=m["wall_restitution"],
+        wall_youngs_modulus=m["wall_youngs_modulus"],
+        clamp_tension=m["clamp_tension"],
+        curvature_radius_min=m["curvature_radius_min"],
+        curvature_radius_max=m["curvature_radius_max"],
+        rolling_friction=m["rolling_friction"],
+    )
+
+
+def column_walls(cfg: Config) -> list[PlaneWall]:
+    """Floor, the four side walls of the box and the gate at x = L_i (normal -x, facing the column). The gate's
+    lower edge is at its point's height, so a lifted gate (moving up) stops touching particles below it."""
+    Lx, Ly, _ = cfg.sections["domain"]["size"]
+    Li = cfg.sections["column"]["length"]
+    return [
+        PlaneWall(point=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), name="floor"),
+        PlaneWall(point=(0.0, 0.0, 0.0), normal=(1.0, 0.0, 0.0), name="x_lo"),
+        PlaneWall(point=(Lx, 0.0, 0.0), normal=(-1.0, 0.0, 0.0), name="x_hi"),
+        PlaneWall(point=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), name="y_lo"),
+        PlaneWall(point=(0.0, Ly, 0.0), normal=(0.0, -1.0, 0.0), name="y_hi"),
+        PlaneWall(point=(Li, 0.0, 0.0), normal=(-1.0, 0.0, 0.0), edge_dir=(0.0, 0.0, 1.0), edge_min=0.0, name="gate"),
+    ]
+
+
+@dataclass
+class Prepared:
+    """A deposited column: particle state (host arrays, float64) and the preparation report."""
+
+    x: np.ndarray
+    q: np.ndarray
+    v: np.ndarray
+    w: np.ndarray
+    report: dict = field(default_factory=dict)
+
+
+def _settle(
+    solver, state, cfg: Config, stage: str, progress: Callable | None, chunk: int
+) -> dict[str, float | bool | str]:
+    from sqwarp.kernels.integrate import energies
+
+    dep = cfg.sections["deposition"]
+    dt = solver.dt
+    t0 = state.time
+    t_start = time.perf_counter()
+    ratio = math.inf
+    converged = False
+    while True:
+        solver.simulate(state, chunk)
+        e = energies(solver.model, state)
+        ke = e["kinetic_translational"] + e["kinetic_rotational"]
+        pe = max(e["potential"], 1e-300)
+        ratio = ke / pe
+        elapsed = state.time - t0
+        if progress is not None:
+            progress(stage, elapsed, dep["max_time"], ratio)
+        if elapsed >= dep["min_time"] and ratio < dep["ke_ratio"]:
+            converged = True
+            break
+        if elapsed >= dep["max_time"] - 0.5 * dt:
+            break
+    return {
+        "stage": stage,
+        "time": state.time - t0,
+        "ke_ratio": ratio,
+        "converged": converged,
+        "wall_time_s": time.perf_counter() - t_start,
+        "narrow_failures": solver.diagnostics.narrow_failures,
+    }
+
+
+def _build(cfg: Config, shapes, x, q, v, w, device, *, material: Material, lock: bool):
+    from sqwarp.solver import Solver
+    from sqwarp.state import State
+
+    model = Model.from_shapes(
+        shapes, material=material, device=device, gravity=cfg.sections["domain"]["gravity"], walls=column_walls(cfg)
+    )
+    model.lock_rotation = lock
+    state = State(len(shapes), device)
+    state.set_from_numpy(x, q, v, w)
+    sol = cfg.sections["solver"]
+    solver = Solver(
+        model,
+        cfg.sections["time"]["dt"],
+        skin=sol["skin_factor"] * model.max_bounding_radius,
+        check_interval=sol["check_interval"],
+    )
+    return model, state, solver
+
+
+def deposit(cfg: Config, device: str, progress: Callable | None = None) -> Prepared:
+    """Prepare the column (module docstring). Returns the settled state and a report with the stage times,
+    final kinetic/potential ratios, the particle count, packing fraction and long-axis orientation histogram."""
+    from sqwarp.metrics import axis_extents, long_axis_angles, orientation_histogram
+    from sqwarp.scene.packing import lattice_pack
+
+    shape = column_shape(cfg)
+    col = cfg.sections["column"]
+    Ly = cfg.sections["domain"]["size"][1]
+    rng = np.random.default_rng(cfg.sections["run"]["seed"])
+    orient = col["orientation"]
+    x, q = lattice_pack(
+        shape,
+        (0.0, 0.0, 0.0),
+        (col["length"], Ly, col["height"] * col["fill_factor"]),
+        rng=rng,
+        orientation=orient,
+        spacing_factor=col["spacing_factor"],
+        jitter=0.3,
+    )
+    n0 = len(x)
+    zeros = np.zeros_like(x)
+    run_mat = material_from_config(cfg)
+    frictionless = replace(run_mat, friction=0.0, wall_friction=0.0)
+    chunk = max(1, int(round(0.01 / cfg.sections["time"]["dt"])))
+    stages = []
+    model, state, solver = _build(cfg, [shape] * n0, x, q, zeros, zeros, device, material=frictionless, lock=True)
+    stages.append(_settle(solver, state, cfg, "settle (locked, frictionless)", progress, chunk))
+    # trim to the target height: delete particles whose top is above it
+    x = state.x.numpy().astype(np.float64)
+    q = state.q.numpy().astype(np.float64)
+    semi = np.tile([shape.a, shape.b, shape.c], (len(x), 1))
+    expo = np.tile([shape.m, shape.n], (len(x), 1))
+    top = x[:, 2] + axis_extents(q, semi, expo)[:, 2]
+    keep = top <= col["height"]
+    x, q = x[keep], q[keep]
+    n = len(x)
+    if n == 0:
+        raise RuntimeError("no particle left below column.height after the first settling stage")
+    model, state, solver = _build(
+        cfg, [shape] * n, x, q, np.zeros_like(x), np.zeros_like(x), device, material=frictionless, lock=True
+    )
+    stages.append(_settle(solver, state, cfg, "settle after trim (locked, frictionless)", progress, chunk))
+    # unlock rotation, friction to its run value
+    model.material = run_mat
+    model.lock_rotation = False
+    solver.update_material()
+    stages.append(_settle(solver, state, cfg, "settle (free, frictional)", progress, chunk))
+    x = state.x.numpy().astype(np.float64)
+    q = state.q.numpy().astype(np.float64)
+    v = state.v.numpy().astype(np.float64)
+    w = state.w.numpy().astype(np.float64)
+    semi = semi[: len(x)]
+    expo = expo[: len(x)]
+    ext = axis_extents(q, semi, expo)
+    H_c = float(np.max(x[:, 2] + ext[:, 2]))
+    phi = n * shape.volume / (col["length"] * Ly * H_c)
+    ang = long_axis_angles(q, semi)
+    counts, edges = orientation_histogram(ang)
+    report = {
+        "particles_generated": n0,
+        "particle_count": n,
+        "column_top": H_c,
+        "packing_fraction": phi,
+        "orientation_histogram_deg": {"counts": counts.tolist(), "edges": edges.tolist()},
+        "stages": stages,
+        "narrow_failures": int(sum(s["narrow_failures"] for s in stages)),
+    }
+    return Prepared(x=x, q=q, v=v, w=w, report=report)
