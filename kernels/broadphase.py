@@ -407,9 +407,7 @@ def scan_scratch(n: int, device) -> list[tuple[wp.array, wp.array]]:
     m = n
     while m > SCAN_TILE:
         m = (m + SCAN_TILE - 1) // SCAN_TILE
-        levels.append(
-            (wp.zeros(m, dtype=wp.int32, device=device), wp.zeros(m, dtype=wp.int32, device=device))
-        )
+        levels.append((wp.zeros(m, dtype=wp.int32, device=device), wp.zeros(m, dtype=wp.int32, device=device)))
     levels.append((wp.zeros(1, dtype=wp.int32, device=device), None))
     return levels
 
@@ -439,9 +437,7 @@ def launch_exclusive_scan(src: wp.array, dst: wp.array, scratch: list[tuple[wp.a
         )
     for lvl in range(len(level_dst) - 2, -1, -1):
         d = level_dst[lvl]
-        wp.launch(
-            add_tile_offsets_kernel, dim=d.shape[0], inputs=[level_dst[lvl + 1]], outputs=[d], device=device
-        )
+        wp.launch(add_tile_offsets_kernel, dim=d.shape[0], inputs=[level_dst[lvl + 1]], outputs=[d], device=device)
 
 
 def grid_dims(particle_count: int, max_dim: int = 128) -> int:

@@ -30,7 +30,6 @@ Contact radius: each body's curvature radius ``1/|K_mean|`` at its own contact p
 from __future__ import annotations
 
 import warp as wp
-
 from sqwarp.kernels.narrowphase import STATUS_CONTACT
 
 
@@ -177,9 +176,7 @@ def pair_forces(
     mi = mass[i]
     mj = mass[j]
     m_star = mi * mj / (mi + mj)
-    fn, ft, xi, es, diss, el = hertz_mindlin(
-        delta, vn, vt, n, hist_xi[p], hist_es[p], r_star, m_star, dt, law
-    )
+    fn, ft, xi, es, diss, el = hertz_mindlin(delta, vn, vt, n, hist_xi[p], hist_es[p], r_star, m_star, dt, law)
     hist_xi[p] = xi
     hist_es[p] = es
     normal_force[p] = fn

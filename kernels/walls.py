@@ -8,17 +8,24 @@ below the plane. The wall has infinite mass and curvature radius, so ``m* = m`` 
 clamped curvature radius at the support point (MFiX's convention). An optional lower edge
 ``(p - point) . edge_dir >= edge_min`` (at the contact point) bounds the plane, which makes a liftable gate.
 Walls move by ``velocity`` [m/s]; an inactive wall (``active = 0``) exerts nothing.
+
+A cylinder wall (``kind = "cylinder"``: axis through ``point`` along ``normal``, ``radius``) holds particles
+inside it (the Man et al. tube). Its deepest point is where the particle's surface normal is radial, found by a
+short fixed-point iteration on the support point; the concave wall's curvature enters ``R*`` as
+``1/R* = 1/R_particle - 1/R_cylinder``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import warp as wp
-
 from sqwarp.kernels.contact_force import ContactLaw, clamp_radius, hertz_mindlin
 from sqwarp.kernels.superquadric import mean_curvature, shape_funcs
 
 _KERNELS: dict = {}
+
+KIND_PLANE = 0
+KIND_CYLINDER = 1
 
 
 def make_wall_kernel(exponents: tuple[float, float] | None):
@@ -44,6 +51,8 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
         wall_edge_dir: wp.array(dtype=wp.vec3),
         wall_edge_min: wp.array(dtype=float),
         wall_active: wp.array(dtype=wp.int32),
+        wall_kind: wp.array(dtype=wp.int32),
+        wall_radius: wp.array(dtype=float),
         law: ContactLaw,
         dt: float,
         hist_xi: wp.array(dtype=wp.vec3),
@@ -62,35 +71,64 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
         rb = bounding_radius[i]
         fsum = wp.vec3(0.0)
         tsum = wp.vec3(0.0)
-        dsum = float(0.0)
+        dsum = 0.0
         for k in range(nw):
             h = i * nw + k
             nrm = wall_normal[k]
             P = wall_point[k]
-            touching = int(0)
-            if wall_active[k] != 0 and wp.dot(xi_ - P, nrm) < rb:
+            touching = 0
+            cyl = wall_kind[k] == KIND_CYLINDER
+            Rc = wall_radius[k]
+            rel = xi_ - P
+            # cheap rejection with the bounding sphere: distance to the plane, or to the cylinder surface
+            gap = wp.dot(rel, nrm)
+            if cyl:
+                gap = Rc - wp.length(rel - nrm * wp.dot(rel, nrm))
+            if wall_active[k] != 0 and gap < rb:
                 R = wp.quat_to_matrix(q[i])
                 abc = semi_axes[i]
                 mn = exponents_[i]
-                sb = sf.support(wp.transpose(R) * (-nrm), abc, mn)
+                n_in = nrm  # unit normal into the domain at the contact (towards the particle)
+                if cyl:
+                    # inside a cylinder (axis nrm through P): the deepest point is where the surface normal is
+                    # radial; a fixed-point iteration on the radial direction of the support point converges in
+                    # a few steps because the particle is small against the cylinder radius
+                    rp = rel - nrm * wp.dot(rel, nrm)
+                    u = wp.vec3(1.0, 0.0, 0.0)
+                    if wp.length(rp) > 1.0e-12:
+                        u = wp.normalize(rp)
+                    for _it in range(4):
+                        sb0 = sf.support(wp.transpose(R) * u, abc, mn)
+                        s0 = xi_ + R * sb0 - P
+                        sp = s0 - nrm * wp.dot(s0, nrm)
+                        if wp.length(sp) > 1.0e-12:
+                            u = wp.normalize(sp)
+                    n_in = -u
+                sb = sf.support(wp.transpose(R) * (-n_in), abc, mn)
                 s = xi_ + R * sb
                 delta = -wp.dot(s - P, nrm)
-                c = s + nrm * (0.5 * delta)
+                if cyl:
+                    sr = (s - P) - nrm * wp.dot(s - P, nrm)
+                    delta = wp.length(sr) - Rc
+                c = s + n_in * (0.5 * delta)
                 if delta > 0.0 and wp.dot(c - P, wall_edge_dir[k]) >= wall_edge_min[k]:
                     touching = 1
                     NN, g, H = sf.gauge_hess(sb, abc, mn)
                     kc = wp.abs(mean_curvature(g, H))
+                    if cyl:
+                        # concave wall: 1/R* = 1/R_particle - 1/R_cylinder
+                        kc = wp.max(kc - 1.0 / Rc, 0.0)
                     r_star = clamp_radius(1.0 / wp.max(kc, 1.0e-30), equivalent_radius[i], law)
                     r = c - xi_
                     vc = v[i] + wp.cross(w[i], r) - wall_velocity[k]
-                    vn = wp.dot(vc, nrm)
-                    vt = vc - nrm * vn
+                    vn = wp.dot(vc, n_in)
+                    vt = vc - n_in * vn
                     fn, ft, hx, es, diss, el = hertz_mindlin(
-                        delta, vn, vt, nrm, hist_xi[h], hist_es[h], r_star, mass[i], dt, law
+                        delta, vn, vt, n_in, hist_xi[h], hist_es[h], r_star, mass[i], dt, law
                     )
                     hist_xi[h] = hx
                     hist_es[h] = es
-                    fc = nrm * fn + ft
+                    fc = n_in * fn + ft
                     fsum = fsum + fc
                     tsum = tsum + wp.cross(r, fc)
                     dsum = dsum + diss
@@ -146,6 +184,13 @@ class WallArrays:
         self.active = wp.array(
             np.array([1 if wl.active else 0 for wl in walls] or [0], np.int32), dtype=wp.int32, device=device
         )
+        kinds = [KIND_CYLINDER if getattr(wl, "kind", "plane") == "cylinder" else KIND_PLANE for wl in walls]
+        self.kind = wp.array(np.array(kinds or [0], np.int32), dtype=wp.int32, device=device)
+        self.radius = wp.array(
+            np.array([getattr(wl, "radius", 0.0) for wl in walls] or [0.0], np.float32),
+            dtype=float,
+            device=device,
+        )
         n = particle_count * W
         self.hist_xi = wp.zeros(n, dtype=wp.vec3, device=device)
         self.hist_es = wp.zeros(n, dtype=float, device=device)
@@ -180,6 +225,8 @@ def launch_wall_forces(kernel, model, state, walls: WallArrays, law: ContactLaw,
             walls.edge_dir,
             walls.edge_min,
             walls.active,
+            walls.kind,
+            walls.radius,
             law,
             float(dt),
             walls.hist_xi,

@@ -88,7 +88,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"H_f = {m['deposit_height']:.4f} m, (L_f - L_i)/L_i = {m['normalized_runout']:.3f}, "
                 f"H_f/H_i = {m['normalized_height']:.3f}"
             )
-        print(f"run directory: {res.out}  ({res.summary['run']['wall_time_s']:.1f} s on {res.summary['run']['device']})")
+        print(
+            f"run directory: {res.out}  ({res.summary['run']['wall_time_s']:.1f} s on {res.summary['run']['device']})"
+        )
         if args.command == "demo":
             from sqwarp.render import render_run
 

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import copy
 import math
-import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 
 class ConfigError(ValueError):
@@ -104,7 +105,7 @@ def _list(item: Callable[[str, Any], Any]):
 def _orientation(key: str, v: Any) -> str | float:
     if isinstance(v, str):
         if v != "random":
-            raise ConfigError(key, f"expected \"random\" or an angle in degrees, got {v!r}")
+            raise ConfigError(key, f'expected "random" or an angle in degrees, got {v!r}')
         return v
     return _range(-360.0, 360.0)(key, v)
 
@@ -112,7 +113,7 @@ def _orientation(key: str, v: Any) -> str | float:
 def _wall_modulus(key: str, v: Any) -> float | None:
     if isinstance(v, str):
         if v != "rigid":
-            raise ConfigError(key, f"expected a modulus [Pa] > 0 or \"rigid\", got {v!r}")
+            raise ConfigError(key, f'expected a modulus [Pa] > 0 or "rigid", got {v!r}')
         return math.inf
     return _range(0.0, None, lo_open=True)(key, v)
 
@@ -127,7 +128,11 @@ REQUIRED = object()
 SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
     "run": {
         "name": (_str(), "run", "label of the run"),
-        "kind": (_str("column", "particles"), "column", "column: the collapse workflow; particles: explicit list"),
+        "kind": (
+            _str("column", "tube", "particles"),
+            "column",
+            "column: Jin et al.'s box and gate; tube: Man et al.'s lifted cylinder; particles: explicit list",
+        ),
         "seed": (_int(0), 0, "random seed (lattice jitter and orientations)"),
     },
     "shape": {
@@ -143,7 +148,7 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
         "friction": (NONNEG, 0.5, "particle-particle Coulomb coefficient"),
         "wall_friction": (NONNEG, 0.5, "particle-wall Coulomb coefficient"),
         "wall_restitution": (UNIT_OPEN, 0.5, "particle-wall restitution in (0, 1]"),
-        "wall_youngs_modulus": (_wall_modulus, None, "wall modulus [Pa] or \"rigid\"; default the particles'"),
+        "wall_youngs_modulus": (_wall_modulus, None, 'wall modulus [Pa] or "rigid"; default the particles\''),
         "clamp_tension": (_bool, True, "clamp the normal force at zero (no attraction)"),
         "curvature_radius_min": (POS, 0.3, "lower clamp of a contact curvature radius / r_v"),
         "curvature_radius_max": (POS, 10.0, "upper clamp of a contact curvature radius / r_v"),
@@ -156,11 +161,25 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
     "column": {
         "length": (POS, 0.06, "L_i: the gate stands at x = length [m]"),
         "height": (POS, 0.06, "H_i: target column height after trimming [m]"),
-        "orientation": (_orientation, "random", "\"random\" or long-axis angle from +x about y [deg]"),
+        "orientation": (_orientation, "random", '"random" or long-axis angle from +x about y [deg]'),
         "gate": (_str("delete", "lift"), "delete", "gate removal: instant deletion or lifting"),
-        "gate_speed": (NONNEG, 1.0, "lifting speed of the gate [m/s] (gate = \"lift\")"),
-        "fill_factor": (_range(1.0, 4.0), 1.5, "lattice height generated, in units of the target height"),
+        "gate_speed": (NONNEG, 1.0, 'lifting speed of the gate [m/s] (gate = "lift")'),
+        "fill_factor": (
+            _range(1.0, 4.0),
+            1.15,
+            "particles generated / particles of the target column at phi 0.62",
+        ),
         "spacing_factor": (_range(1.0, 2.0), 1.03, "lattice spacing / bounding diameter"),
+    },
+    "tube": {
+        "diameter": (POS, 0.114, 'inner diameter of the tube [m] (run.kind = "tube"), centred in the domain'),
+        "height": (POS, 0.285, "column height in the tube after trimming [m]"),
+        "lift_speed": (POS, 6.0, "lifting speed of the tube [m/s]"),
+        "fill_factor": (
+            _range(1.0, 4.0),
+            1.15,
+            "particles generated / particles of the target column at phi 0.62",
+        ),
     },
     "time": {
         "dt": (POS, 1.0e-5, "time step [s]; at most 0.3 x the Rayleigh time of the smallest semi-axis"),
@@ -172,7 +191,11 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
         "min_time": (NONNEG, 0.02, "minimum duration of each settling stage [s]"),
     },
     "rest": {
-        "ke_ratio": (POS, 1.0e-4, "rest: kinetic energy of the deposit network / initial potential below this"),
+        "ke_ratio": (
+            POS,
+            1.0e-4,
+            "rest: kinetic energy of the deposit network / initial potential below this",
+        ),
         "min_time": (NONNEG, 0.2, "no rest verdict before this time after gate removal [s]"),
     },
     "output": {
@@ -312,17 +335,27 @@ def validate(raw: Mapping[str, Any], *, source_text: str | None = None) -> Confi
     col = sections["column"]
     kind = sections["run"]["kind"]
     particles: tuple[ParticleSpec, ...] = ()
+    if kind == "tube":
+        tube = sections["tube"]
+        if tube["diameter"] >= min(size[0], size[1]):
+            raise ConfigError(
+                "tube.diameter", f"{tube['diameter']:g} m does not fit the domain {size[0]:g} x {size[1]:g} m"
+            )
+        if tube["height"] > size[2]:
+            raise ConfigError("tube.height", f"{tube['height']:g} m exceeds domain.size[2] = {size[2]:g} m")
+    if kind in ("column", "tube"):
+        if "particles" in raw:
+            raise ConfigError("particles", 'explicit particles need run.kind = "particles"')
     if kind == "column":
         if "particles" in raw:
             raise ConfigError("particles", 'explicit particles need run.kind = "particles"')
         if col["length"] >= size[0]:
-            raise ConfigError("column.length", f"{col['length']:g} m must be smaller than domain.size[0] = {size[0]:g} m")
-        if col["height"] * col["fill_factor"] > size[2]:
             raise ConfigError(
-                "column.height",
-                f"{col['height']:g} m x column.fill_factor {col['fill_factor']:g} exceeds domain.size[2] = {size[2]:g} m",
+                "column.length", f"{col['length']:g} m must be smaller than domain.size[0] = {size[0]:g} m"
             )
-    else:
+        if col["height"] > size[2]:
+            raise ConfigError("column.height", f"{col['height']:g} m exceeds domain.size[2] = {size[2]:g} m")
+    elif kind == "particles":
         plist = raw.get("particles")
         if not isinstance(plist, list) or not plist:
             raise ConfigError("particles", 'run.kind = "particles" needs a non-empty [[particles]] list')
@@ -333,6 +366,8 @@ def validate(raw: Mapping[str, Any], *, source_text: str | None = None) -> Confi
         _check_particles_geometry(cfg)
     if kind == "column":
         _check_column_fits(cfg)
+    if kind == "tube" and 2.0 * column_shape(cfg).bounding_radius > cfg.sections["tube"]["diameter"]:
+        raise ConfigError("tube.diameter", "narrower than one particle")
     return cfg
 
 
@@ -400,15 +435,36 @@ DT_FRACTION = 0.3
 Hertz contact at the study's impact speeds)."""
 
 
+HERTZ_STEPS = 20
+"""Fewest time steps allowed per Hertz contact of the stiffest clamped radius at 1 m/s."""
+
+
+def hertz_duration(shape, material: Mapping[str, Any], v: float = 1.0) -> float:
+    """Elastic Hertz contact duration [s] of two equal particles at approach speed v [m/s] with the stiffest
+    contact radius the clamp allows, R* = r_max r_v / 2 (t_c = 2.868 (m*^2 / (R* E*^2 v))^(1/5))."""
+    E_star = material["youngs_modulus"] / (2.0 * (1.0 - material["poisson_ratio"] ** 2))
+    m_star = 0.5 * material["density"] * shape.volume
+    r_star = 0.5 * material["curvature_radius_max"] * shape.equivalent_radius
+    return 2.868 * (m_star**2 / (r_star * E_star**2 * v)) ** 0.2
+
+
 def _check_time_step(cfg: Config) -> None:
     shapes = particle_shapes(cfg) if cfg.particles else [column_shape(cfg)]
-    limit = DT_FRACTION * min(rayleigh_time(s, cfg.sections["material"]) for s in shapes)
+    mat = cfg.sections["material"]
+    limit = DT_FRACTION * min(rayleigh_time(s, mat) for s in shapes)
     dt = cfg.sections["time"]["dt"]
     if dt > limit:
         raise ConfigError(
             "time.dt",
             f"{dt:g} s is above the stability limit {limit:.3g} s "
             f"({DT_FRACTION:g} x the Rayleigh time of the smallest semi-axis)",
+        )
+    tc = min(hertz_duration(s, mat) for s in shapes)
+    if dt > tc / HERTZ_STEPS:
+        raise ConfigError(
+            "time.dt",
+            f"{dt:g} s resolves the stiffest Hertz contact (t_c = {tc:.3g} s at 1 m/s with R* at the clamp "
+            f"material.curvature_radius_max) with fewer than {HERTZ_STEPS} steps; use dt <= {tc / HERTZ_STEPS:.3g} s",
         )
 
 
@@ -435,7 +491,9 @@ def _check_particles_geometry(cfg: Config) -> None:
     x = np.array([p.position for p in ps], np.float64)
     q = np.array([p.quaternion for p in ps], np.float64)
     shapes = [Superquadric(*p.semi_axes, *p.exponents) for p in ps]
-    R = _quat_matrices(q)
+    from sqwarp.metrics import rotation_matrices
+
+    R = rotation_matrices(q)
     for k, (s, Rk) in enumerate(zip(shapes, R)):
         for ax in range(3):
             e = np.zeros(3)
@@ -464,20 +522,6 @@ def _check_particles_geometry(cfg: Config) -> None:
             f"particles[{jj[k]}].position",
             f"overlaps particles[{ii[k]}] by {ov[k]:.3g} m (explicit particles must not overlap)",
         )
-
-
-def _quat_matrices(q):
-    import numpy as np
-
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
 
 
 # ------------------------------------------------------------------------------------------------ TOML writer

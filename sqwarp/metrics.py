@@ -267,9 +267,7 @@ def _deposit_arrays(x: np.ndarray, ext: np.ndarray, deposit: np.ndarray | None) 
     return xx, ee
 
 
-def runout_network(
-    x: np.ndarray, ext: np.ndarray, deposit: np.ndarray | None, *, wall_x: float = 0.0
-) -> float:
+def runout_network(x: np.ndarray, ext: np.ndarray, deposit: np.ndarray | None, *, wall_x: float = 0.0) -> float:
     """Final runout ``L_f`` by the network definition [m]: the front of the connected contact network.
 
     ``L_f = max over deposit particles of (x + e_x) - wall_x``: the most advanced point of any particle that
@@ -336,9 +334,7 @@ def layer_profile(
     if xx.shape[0] == 0:
         edges = np.array([wall_x], dtype=np.float64)
         empty = np.zeros(0)
-        return dict(
-            edges=edges, top=empty, thickness=empty, layers=empty, count=empty.astype(int), front=empty
-        )
+        return dict(edges=edges, top=empty, thickness=empty, layers=empty, count=empty.astype(int), front=empty)
     j = np.floor((xx[:, 0] - wall_x) / w).astype(np.int64)
     j = np.maximum(j, 0)  # a centre left of the wall (overlap) belongs to the first bin
     nb = int(j.max()) + 1
@@ -401,9 +397,7 @@ def runout_layers(
     xx, ee = _deposit_arrays(x, ext, deposit)
     if xx.shape[0] == 0:
         raise ValueError("the deposit is empty (no particle-particle contacts)")
-    prof = layer_profile(
-        xx, ee, None, d_eq, bin_width=bin_width, wall_x=wall_x, layer_thickness=layer_thickness
-    )
+    prof = layer_profile(xx, ee, None, d_eq, bin_width=bin_width, wall_x=wall_x, layer_thickness=layer_thickness)
     multi = np.flatnonzero(prof["layers"] >= threshold)
     if multi.size == 0:
         return float("nan")

@@ -62,9 +62,7 @@ class Material:
         e_pp = 1.0 / ((1 - nu**2) / E * 2.0)
         g_pp = 1.0 / (2.0 * (2.0 - nu) * (1.0 + nu) / E * 2.0)
         inv_e_w = (1 - nu**2) / E + (0.0 if math.isinf(Ew) else (1 - nuw**2) / Ew)
-        inv_g_w = 2.0 * (2.0 - nu) * (1.0 + nu) / E + (
-            0.0 if math.isinf(Ew) else 2.0 * (2.0 - nuw) * (1.0 + nuw) / Ew
-        )
+        inv_g_w = 2.0 * (2.0 - nu) * (1.0 + nu) / E + (0.0 if math.isinf(Ew) else 2.0 * (2.0 - nuw) * (1.0 + nuw) / Ew)
         return {
             "E_star": e_pp,
             "G_star": g_pp,
@@ -102,6 +100,34 @@ class PlaneWall:
     edge_min: float = -1.0
     active: bool = True
     name: str = ""
+    kind: str = "plane"
+    """``"plane"``, or ``"cylinder"`` (see :class:`CylinderWall`)."""
+    radius: float = 0.0
+    """Cylinder radius [m] (cylinders only)."""
+
+
+def CylinderWall(
+    center: tuple[float, float, float],
+    radius: float,
+    *,
+    axis: tuple[float, float, float] = (0.0, 0.0, 1.0),
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    edge_min: float = 0.0,
+    name: str = "tube",
+) -> PlaneWall:
+    """A cylinder of ``radius`` [m] around the axis through ``center`` that keeps particles inside. Its lower end
+    is at ``center`` (contacts count where the contact point is at least ``edge_min`` above it along the axis),
+    so moving it along the axis lifts it off the particles below."""
+    return PlaneWall(
+        point=center,
+        normal=axis,
+        velocity=velocity,
+        edge_dir=axis,
+        edge_min=edge_min,
+        name=name,
+        kind="cylinder",
+        radius=float(radius),
+    )
 
 
 @dataclass
@@ -215,6 +241,4 @@ class Model:
         (LIGGGHTS' superquadric convention, verification-data.md section 1.1)."""
         mat = self.material
         G = mat.youngs_modulus / (2.0 * (1.0 + mat.poisson_ratio))
-        return (
-            math.pi * self.min_semi_axis * math.sqrt(mat.density / G) / (0.1631 * mat.poisson_ratio + 0.8766)
-        )
+        return math.pi * self.min_semi_axis * math.sqrt(mat.density / G) / (0.1631 * mat.poisson_ratio + 0.8766)

@@ -41,6 +41,10 @@ SERIES_NAMES = (
 )
 
 
+class RunAborted(RuntimeError):
+    """Raised by the ``abort_after_checkpoints`` testing aid of :func:`run`."""
+
+
 class RunDirError(ValueError):
     """The output directory exists and is not empty (and neither resume nor overwrite was asked for)."""
 
@@ -94,7 +98,7 @@ def _schedule(cfg: Config) -> dict[str, int]:
 
 def _build_collapse(cfg: Config, device: str, x, q, v, w, capacity: int | None = None):
     from sqwarp.model import Model, PlaneWall
-    from sqwarp.scene.column import column_walls, material_from_config
+    from sqwarp.scene.column import material_from_config, scene_walls
     from sqwarp.solver import Solver
     from sqwarp.state import State
 
@@ -111,7 +115,7 @@ def _build_collapse(cfg: Config, device: str, x, q, v, w, capacity: int | None =
         ]
     else:
         shapes = [column_shape(cfg)] * len(x)
-        walls = column_walls(cfg)
+        walls = scene_walls(cfg)
     model = Model.from_shapes(
         shapes,
         material=material_from_config(cfg),
@@ -158,9 +162,9 @@ def _sample(solver, state, model, semi_min: np.ndarray, diag0: tuple[int, int]) 
     m = model.mass.numpy().astype(np.float64)
     inertia = model.inertia.numpy().astype(np.float64)
     # rotational KE of the deposit: 1/2 w . (R I R^T w) evaluated per particle in the body frame
-    from sqwarp.config import _quat_matrices
+    from sqwarp.metrics import rotation_matrices
 
-    R = _quat_matrices(state.q.numpy().astype(np.float64))
+    R = rotation_matrices(state.q.numpy().astype(np.float64))
     wb = np.einsum("nji,nj->ni", R, wv)
     ke_p = 0.5 * m * np.sum(v * v, axis=1) + 0.5 * np.sum(inertia * wb * wb, axis=1)
     d = solver.diagnostics
@@ -187,38 +191,45 @@ def _final_metrics(cfg: Config, model, state, pairs: np.ndarray, E_p0: float, pr
     from sqwarp import metrics as M
 
     x = state.x.numpy().astype(np.float64)
-    q = state.q.numpy().astype(np.float64)
-    semi = model.semi_axes.numpy().astype(np.float64)
-    expo = model.exponents.numpy().astype(np.float64)
-    ext = M.axis_extents(q, semi, expo)
     n = model.particle_count
-    dep = M.deposit_mask(n, pairs)
-    out: dict = {"particle_count": n, "deposit_particle_count": int(dep.sum())}
+    out: dict = {"particle_count": n, "deposit_particle_count": int(M.deposit_mask(n, pairs).sum())}
     if cfg.particles:
         return out
+    if cfg.sections["run"]["kind"] == "tube":
+        # runout radius: the farthest reach of the deposit from the tube axis (support point along the radial
+        # direction of each deposit particle)
+        Lx, Ly, _ = cfg.sections["domain"]["size"]
+        q = state.q.numpy().astype(np.float64)
+        semi = model.semi_axes.numpy().astype(np.float64)
+        expo = model.exponents.numpy().astype(np.float64)
+        dep = M.deposit_mask(n, pairs)
+        rel = x[:, :2] - np.array([0.5 * Lx, 0.5 * Ly])
+        r = np.linalg.norm(rel, axis=1)
+        u = np.zeros_like(x)
+        u[:, :2] = rel / np.maximum(r, 1e-300)[:, None]
+        ub = np.einsum("nji,nj->ni", M.rotation_matrices(q), u)
+        reach = r + M.support_function(ub, semi, expo)
+        R0 = 0.5 * cfg.sections["tube"]["diameter"]
+        Rf = float(reach[dep].max()) if dep.any() else float("nan")
+        out.update({"runout_radius": Rf, "initial_radius": R0, "normalized_runout": (Rf - R0) / R0})
+        out["initial_potential_energy"] = E_p0
+        return out
     col = cfg.sections["column"]
-    shape = column_shape(cfg)
-    d_eq = cfg.sections["shape"]["d_eq"]
-    Ly = cfg.sections["domain"]["size"][1]
-    Lf_net = M.runout_network(x, ext, dep)
-    Lf_lay = M.runout_layers(x, ext, dep, d_eq)
-    Hf = M.deposit_height(x, ext, dep, d_eq=d_eq, width=Ly)
-    Li = col["length"]
-    Hi = float(prep_report.get("column_top", col["height"]))
     out.update(
-        {
-            "runout_distance": Lf_net,
-            "runout_distance_network": Lf_net,
-            "runout_distance_layers": Lf_lay,
-            "deposit_height": Hf,
-            "initial_length": Li,
-            "initial_height": Hi,
-            "packing_fraction_initial": float(prep_report.get("packing_fraction", float("nan"))),
-            "initial_potential_energy": E_p0,
-            "shape_volume": shape.volume,
-        }
+        M.collapse_metrics(
+            x,
+            state.q.numpy().astype(np.float64),
+            model.semi_axes.numpy().astype(np.float64),
+            model.exponents.numpy().astype(np.float64),
+            pairs,
+            d_eq=cfg.sections["shape"]["d_eq"],
+            initial_length=col["length"],
+            initial_height=float(prep_report.get("column_top", col["height"])),
+            width=cfg.sections["domain"]["size"][1],
+            packing_fraction_initial=prep_report.get("packing_fraction"),
+        )
     )
-    out.update(M.normalized(Lf_net, Hf, Li, Hi))
+    out["initial_potential_energy"] = E_p0
     return out
 
 
@@ -230,6 +241,7 @@ def run(
     resume: bool = False,
     overwrite: bool = False,
     progress: bool = True,
+    abort_after_checkpoints: int | None = None,
 ) -> RunResult:
     """Run one simulation and write its run directory (see ``interfaces.md``: result.h5, summary.json, vtk/,
     checkpoint.h5; rendering is separate, :func:`sqwarp.render.render_run`).
@@ -241,6 +253,8 @@ def run(
         resume: continue from ``out/checkpoint.h5``.
         overwrite: delete an existing ``out`` first.
         progress: show a progress line on stderr.
+        abort_after_checkpoints: testing aid: raise :class:`RunAborted` right after this many checkpoints of the
+            collapse have been written (as if the process had been killed there).
 
     Raises:
         ConfigError: invalid configuration (nothing is written).
@@ -312,7 +326,11 @@ def run(
             x, q, v, w = prep.x, prep.q, prep.v, prep.w
             prep_report = prep.report
             write_prepared(
-                prep_path, x, q, v, w,
+                prep_path,
+                x,
+                q,
+                v,
+                w,
                 np.tile([column_shape(cfg).a, column_shape(cfg).b, column_shape(cfg).c], (len(x), 1)),
                 np.tile([column_shape(cfg).m, column_shape(cfg).n], (len(x), 1)),
                 {"report": json.dumps(prep_report), "config": cfg.to_toml()},
@@ -323,7 +341,9 @@ def run(
         if not cfg.particles:
             gate_removed = True
             col = cfg.sections["column"]
-            if col["gate"] == "delete":
+            if cfg.sections["run"]["kind"] == "tube":
+                solver.set_wall_velocity(GATE, (0.0, 0.0, cfg.sections["tube"]["lift_speed"]))
+            elif col["gate"] == "delete":
                 solver.set_wall_active(GATE, False)
             else:
                 solver.set_wall_velocity(GATE, (0.0, 0.0, col["gate_speed"]))
@@ -363,8 +383,18 @@ def run(
         xs, qs, vs, ws = (a.numpy() for a in (state.x, state.q, state.v, state.w))
         writer.append_frame(state.time, xs, qs, vs, ws)
         if vtk is not None:
-            vtk.write(state.time, xs, qs, semi, model.exponents.numpy(), vs, ws,
-                      meshes=cfg.sections["output"]["vtk_meshes"])
+            vtk.write(
+                state.time,
+                xs,
+                qs,
+                semi,
+                model.exponents.numpy(),
+                vs,
+                ws,
+                meshes=cfg.sections["output"]["vtk_meshes"],
+            )
+
+    n_ck = [0]
 
     def checkpoint():
         names = [f"p{k}" for k in range(len(solver._persistent_arrays(state)))]
@@ -381,9 +411,14 @@ def run(
             "prep_report": prep_report,
         }
         write_checkpoint(ck_path, arrays, meta)
+        n_ck[0] += 1
+        if abort_after_checkpoints is not None and n_ck[0] >= abort_after_checkpoints:
+            writer.close()
+            raise RunAborted(f"aborted after {n_ck[0]} checkpoints at t = {state.time:.6g} s")
 
     diag0 = (solver.diagnostics.narrow_failures, solver.diagnostics.narrow_fallbacks)
     if not resuming:
+        solver.evaluate_contacts(state)
         s, pairs, _ = _sample(solver, state, model, semi_min, diag0)
         writer.append_series(s)
         write_frame()
@@ -403,8 +438,13 @@ def run(
         writer.append_series(s)
         if step % sched["frame"] == 0 or step in sched["render"]:
             write_frame()
-        bar.update("collapse" if not cfg.particles else "run", state.time, t_end, step,
-                   f"Z = {s['coordination_number']:.2f}")
+        bar.update(
+            "collapse" if not cfg.particles else "run",
+            state.time,
+            t_end,
+            step,
+            f"Z = {s['coordination_number']:.2f}",
+        )
         if step % sched["checkpoint"] == 0:
             checkpoint()
         if (

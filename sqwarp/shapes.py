@@ -135,9 +135,7 @@ class Superquadric:
         function."""
         e1 = 2.0 / self.n
         e2 = 2.0 / self.m
-        return (
-            2.0 * self.a * self.b * self.c * e1 * e2 * _beta(0.5 * e1 + 1.0, e1) * _beta(0.5 * e2, 0.5 * e2)
-        )
+        return 2.0 * self.a * self.b * self.c * e1 * e2 * _beta(0.5 * e1 + 1.0, e1) * _beta(0.5 * e2, 0.5 * e2)
 
     def mass(self, density: float) -> float:
         """Mass ``density * volume`` [kg].

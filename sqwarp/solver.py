@@ -79,8 +79,7 @@ class Solver:
     Args:
         model: the particles, material and walls.
         dt: time step [s].
-        skin: pair-list skin [m]; default 0.1 x the smallest semi-axis... see code (a tenth of the largest
-            bounding radius).
+        skin: pair-list skin [m]; default 0.2 x the largest bounding radius.
         capacity: initial pair-list capacity; default 8 per particle (grows on demand).
         settings: narrow-phase iteration settings.
         check_interval: steps per block between host checks (and per captured CUDA graph).
@@ -182,12 +181,24 @@ class Solver:
         launch_move_walls(self.walls, dt)
         integrate_particles(model, state, dt)
 
+    def evaluate_contacts(self, state: State) -> None:
+        """Evaluate the contact geometry and forces of the current state without advancing it (for output at
+        t = 0): the pair list is built if needed, the contact law runs with a zero time increment (tangential
+        history and dissipation unchanged), and the force accumulators are cleared again."""
+        self._ensure_built(state)
+        model = self.model
+        launch_narrowphase(self._narrow, model, state, self.pairs, self.contacts)
+        launch_pair_forces(model, state, self.pairs, self.contacts, self.law_pp, 0.0)
+        launch_wall_forces(self._wall_kernel, model, state, self.walls, self.law_pw, 0.0)
+        state.f.zero_()
+        state.t.zero_()
+
     # ------------------------------------------------------------------------------------------------- run loop
     def _persistent_arrays(self, state: State) -> list[wp.array]:
         p, c, w = self.pairs, self.contacts, self.walls
         arrs = [state.x, state.q, state.v, state.w, state.f, state.t, state.dissipated]
         arrs += [c.warm_a, c.warm_b, c.warm_flag, c.hist_xi, c.hist_es]
-        arrs += [w.point, w.hist_xi, w.hist_es]
+        arrs += [w.point, w.velocity, w.active, w.hist_xi, w.hist_es]
         arrs += p.persistent_arrays()
         return arrs
 

@@ -20,9 +20,7 @@ class State:
         self.device = wp.get_device(device)
         self.x = wp.zeros(n, dtype=wp.vec3, device=device)
         """Centre-of-mass position [m], shape (N,), vec3."""
-        self.q = wp.array(
-            np.tile(np.array([0.0, 0.0, 0.0, 1.0], np.float32), (n, 1)), dtype=wp.quat, device=device
-        )
+        self.q = wp.array(np.tile(np.array([0.0, 0.0, 0.0, 1.0], np.float32), (n, 1)), dtype=wp.quat, device=device)
         """Orientation, body-to-world unit quaternion (x, y, z, w), shape (N,), quat."""
         self.v = wp.zeros(n, dtype=wp.vec3, device=device)
         """Linear velocity [m/s], shape (N,), vec3."""

@@ -22,7 +22,8 @@ module deliberately does *not*: it finds the minimiser by
    ``i, j in -2..2``, in the tangent plane of A at the current point, each projected radially onto the
    surface (a parametrisation-free search on the surface itself). The best node becomes the new centre;
    the step halves when it is interior (|i|, |j| <= 1) and doubles (capped) when it is on the rim, so the
-   search both walks and zooms. It stops at ``h = 1e-6 max(a,b,c)``;
+   search both walks and zooms. Moves need a decrease beyond round-off; the search stops when the whole
+   stencil is within round-off of its centre (h ~ sqrt(eps) of the size for a quadratic objective);
 3. a polish by model-based descent: the gradient (fourth-order central differences, +-h and +-2h,
    ``h = 3e-5 max(a,b,c)``) and Hessian (second order) of the objective in the same tangent coordinates are
    estimated from a 13-point stencil of *values*, and the model's minimiser is tried with a short line
@@ -35,13 +36,15 @@ The minimum over a convex body of the convex function N_B is unique when B's cen
 N_B restricted to A's *surface* can also have local minima on A's far side; these have much larger values
 than the near-side minimum, so the global sampling stage selects the right basin.
 
-Accuracy (float64, measured on random pairs of the 12 classes aspect {1/3, 1, 3} x blockiness {2, 3, 5, 8},
-also mixed and separated): deepest points and normals agree with a 2.5x denser global grid to ~4e-10 of the
-particle size, overlaps to ~3e-12, and the independent stationarity condition (n_A antiparallel to grad N_B
-at p_A) holds to ~1e-9 rad. Flat face-to-face contacts of blocky particles have an almost constant objective
-over the face, so the point there is ill-determined, but the overlap and normal are not (their errors are of
-order (position error / a)^(m-1)). Cost: ~0.2 ms per deepest point on one CPU core (about 4 s for
-``contact_geometry`` on 12 x 1000 pairs, 15 s for generating them with ``random_overlapping_pairs``).
+Accuracy (float64, measured on ~30,000 random pairs of the 12 classes aspect {1/3, 1, 3} x blockiness
+{2, 3, 5, 8}, also mixed, rescaled, deeply overlapping and separated): deepest points agree with a 2.5x denser
+global grid to ~3e-10 of the particle size, normals to ~2e-11, overlaps to ~5e-12, and the independent
+stationarity condition (n_A antiparallel to grad N_B at p_A) holds to ~1e-9 rad (typically 1e-11).
+Degenerate contacts are resolved only as far as values allow: on flat face-to-face contacts of blocky
+particles the objective is almost constant over the face, so the point is ill-determined there, but the
+overlap and normal are not (their errors are of order (position error / a)^(m-1)). Cost: ~0.2 ms per deepest
+point on one CPU core (about 5 s for ``contact_geometry`` on 12 x 1000 pairs and 17 s for generating them
+with ``random_overlapping_pairs``, on 2 shared cores).
 
 Arrays are batched over K pairs: positions ``(K, 3)``, quaternions ``(K, 4)`` in (x, y, z, w) order,
 body-to-world; ``abc`` ``(K, 3)`` or ``(3,)``, ``mn`` ``(K, 2)`` or ``(2,)``; everything float64.
@@ -325,12 +328,8 @@ class _Problem:
 
     def __init__(self, A: Body, B: Body):
         col = np.s_[:, None]
-        self.sA = _Shape(
-            A.abc[:, 0][col], A.abc[:, 1][col], A.abc[:, 2][col], A.mn[:, 0][col], A.mn[:, 1][col]
-        )
-        self.sB = _Shape(
-            B.abc[:, 0][col], B.abc[:, 1][col], B.abc[:, 2][col], B.mn[:, 0][col], B.mn[:, 1][col]
-        )
+        self.sA = _Shape(A.abc[:, 0][col], A.abc[:, 1][col], A.abc[:, 2][col], A.mn[:, 0][col], A.mn[:, 1][col])
+        self.sB = _Shape(B.abc[:, 0][col], B.abc[:, 1][col], B.abc[:, 2][col], B.mn[:, 0][col], B.mn[:, 1][col])
         RA, RB = rotation_matrix(A.q), rotation_matrix(B.q)
         self.RA = RA
         M = np.einsum("kji,kjl->kil", RB, RA)  # R_B^T R_A
@@ -390,9 +389,7 @@ def _evaluate_offsets(prob, p, t1, t2, h, oi, oj):
     return (x, y, z), prob.objective(x, y, z)
 
 
-_PI, _PJ = (
-    arr.ravel().astype(np.float64) for arr in np.meshgrid(np.arange(-2, 3), np.arange(-2, 3), indexing="ij")
-)
+_PI, _PJ = (arr.ravel().astype(np.float64) for arr in np.meshgrid(np.arange(-2, 3), np.arange(-2, 3), indexing="ij"))
 _PINTERIOR = (np.abs(_PI) <= 1) & (np.abs(_PJ) <= 1)
 # Polish stencil: centre, (+-1, 0), (+-2, 0), (0, +-1), (0, +-2), then the diagonals (1, 1), (1, -1),
 # (-1, 1), (-1, -1).
@@ -423,10 +420,10 @@ def _global_stage(prob: _Problem, grid: int) -> tuple[np.ndarray, np.ndarray]:
 def _pattern_search(prob, p, f, h, max_rounds):
     """Compass search on the surface (see module docstring); vectorised, finished pairs drop out.
 
-    Moves need a decrease beyond round-off (``8 max(m_B, n_B) eps |f|``), so the search does not random-walk on noise; a pair
-    is finished when its whole stencil is within round-off of the centre (the resolution limit of value
-    comparisons: h ~ sqrt(eps) of the size where the objective is quadratic, larger where it is flat) or
-    when ``h`` falls below ``1e-9 max(a, b, c)``."""
+    Moves need a decrease beyond round-off (``8 max(m_B, n_B) eps |f|``), so the search does not random-walk
+    on noise; a pair is finished when its whole stencil is within round-off of the centre (the resolution
+    limit of value comparisons: h ~ sqrt(eps) of the size where the objective is quadratic, larger where it
+    is flat) or when ``h`` falls below ``1e-9 max(a, b, c)``."""
     h_min = _H_MIN * prob.L
     h_max = 4.0 * h
     active = np.arange(len(p))
@@ -486,19 +483,19 @@ def _polish(prob, p, f, max_steps):
         length = np.hypot(ds, dt)
         # Steepest-descent fallback: a step of 4 stencil spacings; any step: at most 0.1 max(a, b, c).
         cap = np.where(convex, 0.1 * sub.L, 4.0 * hf)
-        scale = np.where(
-            convex, np.minimum(1.0, cap / np.maximum(length, _TINY)), cap / np.maximum(length, _TINY)
-        )
+        scale = np.where(convex, np.minimum(1.0, cap / np.maximum(length, _TINY)), cap / np.maximum(length, _TINY))
         ds, dt, length = ds * scale, dt * scale, length * scale
-        (x, y, z), fn = _evaluate_offsets(
-            sub, pa, ds[:, None] * t1, dt[:, None] * t2, np.ones(len(pa)), _LS, _LS
-        )
-        # Long steps: the best fraction, if it lowers the objective beyond round-off. Short steps (the model's final ones): the
-        # full step, if it is within round-off of the objective -- there values cannot rank the fractions.
+        (x, y, z), fn = _evaluate_offsets(sub, pa, ds[:, None] * t1, dt[:, None] * t2, np.ones(len(pa)), _LS, _LS)
+        # Long steps: the best fraction, if it lowers the objective beyond round-off. Short steps (the model's
+        # final ones): the full step, if it is within round-off of the objective -- there values cannot rank
+        # the fractions.
         short = length <= 4.0 * hf
-        # The reference is the larger of the stored value and the fresh centre value: the stored one is the
-        # minimum of many noisy evaluations and so biased low by a few ulp.
-        full_ok = short & (fn[:, 0] <= np.maximum(fa, f0) + 2.0 * sub.noise * np.abs(fa))
+        # The reference is the larger of the stored value and the fresh centre value (the stored one is the
+        # minimum of many noisy evaluations, so biased low), plus the round-off measured on the stencil: the
+        # fourth differences along the axes are pure noise for a smooth objective (h^4 f'''' is far smaller).
+        d4 = np.abs(sp2 - 4.0 * sp1 + 6.0 * f0 - 4.0 * sm1 + sm2) + np.abs(tp2 - 4.0 * tp1 + 6.0 * f0 - 4.0 * tm1 + tm2)
+        tol = 2.0 * sub.noise * np.abs(fa) + d4
+        full_ok = short & (fn[:, 0] <= np.maximum(fa, f0) + tol)
         k = np.where(full_ok, 0, np.argmin(fn, axis=1))
         r = np.arange(len(k))
         fk = fn[r, k]
@@ -627,9 +624,9 @@ def random_overlapping_pairs(
     """Random overlapping pairs: uniform random orientations of A (at the origin) and B, a uniform random
     direction ``u`` of B's centre, and the touching distance ``t_touch`` along ``u`` (where the oracle's
     minimum of N_B over A's surface equals 1) found by a bracketing root finder (Illinois regula falsi, i.e.
-    bisection with secant steps; bracket [r_in_A + r_in_B, |abc_A| + |abc_B|] from the inscribed and bounding
-    spheres). B is then placed at ``(t_touch - s) u``, ``s = target * min semi-axis of both`` with ``target``
-    uniform in ``overlap_range``.
+    bisection with secant steps; bracket from B's centre on A's surface, where min N_B = 0, to the bounding
+    spheres apart). B is then placed at ``(t_touch - s) u``, ``s = target * min semi-axis of both`` with
+    ``target`` uniform in ``overlap_range``.
 
     ``s`` is the approach along ``u``, not the overlap: tests must compare against the overlap the oracle
     measures for the returned pose (``contact_geometry(...)["overlap"]``), which is ``~ s (u . normal)``.
@@ -665,21 +662,19 @@ def random_overlapping_pairs(
         return deepest_point(A, B, grid=grid).value - 1.0
 
     all_idx = np.arange(K)
-    t_lo = abc_a.min(axis=1) + abc_b.min(axis=1)
+    # Lower end: B's centre on A's surface, t = 1 / N_A(u) (N_A is degree-1 homogeneous); A's surface then
+    # passes through B's centre, so min N_B = 0 there, exactly. Beyond it B's centre is outside A and min N_B
+    # increases monotonically with t. Upper end: the bounding spheres (radius |abc|) are apart.
+    u_body = np.einsum("kji,kj->ki", rotation_matrix(qa), u)
+    t_lo = 1.0 / gauge(u_body, abc_a, mn_a)
+    f_lo = np.full(K, -1.0)
     t_hi = np.linalg.norm(abc_a, axis=1) + np.linalg.norm(abc_b, axis=1)
-    f_lo = residual(all_idx, t_lo)
-    for _ in range(8):  # inscribed spheres only touch at t_lo; move inwards until the residual is negative
-        bad = f_lo > 0.0
-        if not bad.any():
-            break
-        t_lo[bad] *= 0.9
-        f_lo[bad] = residual(all_idx[bad], t_lo[bad])
     f_hi = residual(all_idx, t_hi)
-    if (f_lo > 0.0).any() or (f_hi <= 0.0).any():
+    if (f_hi <= 0.0).any():
         raise RuntimeError("could not bracket the touching distance")
-    t = np.where(f_lo == 0.0, t_lo, t_hi)
-    side = np.zeros(K, dtype=np.int8)
-    active = all_idx[f_lo != 0.0]
+    t = t_hi.copy()
+    side = np.zeros(K, dtype=np.int8)  # which end the last iterate replaced (Illinois bookkeeping)
+    active = all_idx
     for _ in range(max_iter):
         if active.size == 0:
             break

@@ -33,9 +33,7 @@ def brute_force_pairs(x: np.ndarray, r: np.ndarray, skin: float) -> tuple[set, .
     upper = np.triu(np.ones_like(d, dtype=bool), 1)
     strict = np.nonzero(upper & (d < cut * (1.0 - BAND)))
     loose = np.nonzero(upper & (d < cut * (1.0 + BAND)))
-    return set(zip(*(a.tolist() for a in strict), strict=True)), set(
-        zip(*(a.tolist() for a in loose), strict=True)
-    )
+    return set(zip(*(a.tolist() for a in strict), strict=True)), set(zip(*(a.tolist() for a in loose), strict=True))
 
 
 def assert_pairs_match(pairs: np.ndarray, strict: set, loose: set) -> None:

@@ -43,9 +43,7 @@ def _track(solver: Solver, state: State, steps: int, source: str):
     for k in range(steps):
         solver.simulate(state, 1)
         if source == "pair":
-            ov[k] = max(float(solver.contacts.overlap.numpy()[0]), 0.0) * (
-                solver.contacts.status.numpy()[0] == 1
-            )
+            ov[k] = max(float(solver.contacts.overlap.numpy()[0]), 0.0) * (solver.contacts.status.numpy()[0] == 1)
             fn[k] = solver.contacts.normal_force.numpy()[0]
         else:
             x = state.x.numpy()[0]
@@ -80,9 +78,7 @@ def test_co1_two_spheres_elastic(device):
     dt = tc / 400
     gap = 2.0e-6
     st = State(2, device)
-    st.set_from_numpy(
-        np.array([[-R - gap / 2, 0, 0], [R + gap / 2, 0, 0]]), v=np.array([[10.0, 0, 0], [-10.0, 0, 0]])
-    )
+    st.set_from_numpy(np.array([[-R - gap / 2, 0, 0], [R + gap / 2, 0, 0]]), v=np.array([[10.0, 0, 0], [-10.0, 0, 0]]))
     solver = Solver(model, dt, skin=0.2 * R)
     steps = int(1.3 * tc / dt) + 20
     ov, fn = _track(solver, st, steps, "pair")
@@ -282,9 +278,7 @@ def test_co6_spinning_sphere_sliding(device):
         vs = tan_i * vn  # contact-point slip speed, here from spin alone (no translation along x)
         st = State(1, device)
         # spin about -y: the bottom point (-R z) moves at omega x (-R z) = +vs along x
-        st.set_from_numpy(
-            np.array([[0, 0, R + 1e-8]]), v=np.array([[0.0, 0, -vn]]), w=np.array([[0, -vs / R, 0]])
-        )
+        st.set_from_numpy(np.array([[0, 0, R + 1e-8]]), v=np.array([[0.0, 0, -vn]]), w=np.array([[0, -vs / R, 0]]))
         solver = Solver(model, dt, skin=0.05 * R, check_interval=100)
         solver.simulate(st, int(1.5 * tc / dt))
         v = st.v.numpy()[0]

@@ -5,10 +5,10 @@ exits with status 2 and writes nothing (interfaces.md, "Bad input")."""
 from __future__ import annotations
 
 import copy
-import tomllib
 from pathlib import Path
 
 import pytest
+import tomllib
 
 from sqwarp.cli import demo_config_text, main
 from sqwarp.config import ConfigError, load_config
@@ -88,8 +88,16 @@ BAD = [
         _particles([{"position": [0.05, 0.05, 0.05], "shape": {"semi_axes": [0.005] * 3, "exponents": [1.0, 2.0]}}]),
         "particles[0].shape.exponents[0]",
     ),
-    ("explicit particle unknown key", _particles([{"position": [0.05] * 3, "colour": 1}]), "particles[0].colour"),
-    ("explicit particle zero quaternion", _particles([{"position": [0.05] * 3, "quaternion": [0, 0, 0, 0]}]), "quaternion"),
+    (
+        "explicit particle unknown key",
+        _particles([{"position": [0.05] * 3, "colour": 1}]),
+        "particles[0].colour",
+    ),
+    (
+        "explicit particle zero quaternion",
+        _particles([{"position": [0.05] * 3, "quaternion": [0, 0, 0, 0]}]),
+        "quaternion",
+    ),
     ("particles list missing", {"run": {"kind": "particles"}}, "particles"),
 ]
 

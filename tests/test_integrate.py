@@ -390,9 +390,7 @@ def test_lock_rotation(device):
         lock_model.gravity = model.gravity
         state = State(n, device=device)
         q0 = random_quats(rng, n)
-        state.set_from_numpy(
-            rng.uniform(-1, 1, (n, 3)), q=q0, v=rng.uniform(-1, 1, (n, 3)), w=[[5, 0, 1], [0, 2, 3]]
-        )
+        state.set_from_numpy(rng.uniform(-1, 1, (n, 3)), q=q0, v=rng.uniform(-1, 1, (n, 3)), w=[[5, 0, 1], [0, 2, 3]])
         s0 = read(state)
         q_bits = state.q.numpy().copy()
         for _ in range(K):

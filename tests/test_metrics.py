@@ -373,10 +373,7 @@ def test_long_axis_angle_known_rotations(theta: float, A: float) -> None:
     phi = 90.0 - theta if A > 1 else -theta
     spins = np.linspace(0.0, 2 * math.pi, 5)
     q = np.array(
-        [
-            quat_mul(quat_axis_angle((0, 1, 0), math.radians(phi)), quat_axis_angle(long_body, w))
-            for w in spins
-        ]
+        [quat_mul(quat_axis_angle((0, 1, 0), math.radians(phi)), quat_axis_angle(long_body, w)) for w in spins]
     )
     for qi in q:  # the construction itself: long axis at (cos theta, 0, sin theta) up to sign
         d = rotate(qi, np.array(long_body, dtype=float))
@@ -441,9 +438,7 @@ def test_axis_extents_vs_device_support(s: Superquadric) -> None:
     ref_neg = np.asarray(s.support_height(-u)).reshape(12, 3)
     np.testing.assert_allclose(ext, ref, rtol=10 * EPS32, atol=0)
     np.testing.assert_allclose(ext, ref_neg, rtol=10 * EPS32, atol=0)
-    ident = metrics.axis_extents(
-        np.array([[0, 0, 0, 1.0]]), np.array([[s.a, s.b, s.c]]), np.array([[s.m, s.n]])
-    )
+    ident = metrics.axis_extents(np.array([[0, 0, 0, 1.0]]), np.array([[s.a, s.b, s.c]]), np.array([[s.m, s.n]]))
     np.testing.assert_allclose(ident[0], [s.a, s.b, s.c], rtol=1e-14)
 
 
@@ -454,9 +449,7 @@ def test_axis_extents_vs_device_support(s: Superquadric) -> None:
 def test_column_packing_fraction_cubic_lattice() -> None:
     """Reference: a 4 x 4 x 4 simple cubic lattice of touching spheres fills the box L = W = H = 4 d_eq, whose
     solid fraction is pi/6 exactly; float64 round-off tolerance."""
-    x, _ = lattice(
-        [(i, j, k) for i in range(4) for j in range(4) for k in range(4)], (D_EQ,) * 3, (R_EQ,) * 3
-    )
+    x, _ = lattice([(i, j, k) for i in range(4) for j in range(4) for k in range(4)], (D_EQ,) * 3, (R_EQ,) * 3)
     vol = np.full(x.shape[0], math.pi * D_EQ**3 / 6.0)
     phi = metrics.column_packing_fraction(x, sphere_ext(x.shape[0]), vol, 4 * D_EQ, 4 * D_EQ)
     assert phi == pytest.approx(math.pi / 6.0, rel=1e-12)

@@ -1,7 +1,8 @@
 # SPDX-License-Identifier: Apache-2.0
 """Narrow phase (deepest-point Newton with warm start and homotopy fallback) against an independent float64
-oracle (``narrowphase_reference.py``: dense surface sampling plus a derivative-free local search, no Newton and
-no Lagrange system) on random overlapping pose pairs of every shape class of the study."""
+oracle (``narrowphase_reference.py``: dense surface sampling, a pattern search and a polish by quadratic fits
+to objective values; no analytic derivatives and no Lagrange system) on random overlapping pose pairs of every
+shape class of the study."""
 
 from __future__ import annotations
 
@@ -11,9 +12,9 @@ import numpy as np
 import pytest
 import warp as wp
 from narrowphase_reference import contact_geometry, random_overlapping_pairs
+from sqwarp.kernels.narrowphase import FLAG_FALLBACK, launch_narrowphase, make_narrowphase_kernel
 
 from sqwarp.contact_data import ContactData
-from sqwarp.kernels.narrowphase import FLAG_FALLBACK, launch_narrowphase, make_narrowphase_kernel
 from sqwarp.model import Model
 from sqwarp.shapes import Superquadric
 from sqwarp.state import State

@@ -4,9 +4,10 @@ brute force and the stationarity condition, so that the Warp narrow-phase tests 
 
 Tolerances follow from the oracle's error budget (module docstring there): its polish resolves deepest
 points to ~eps/h ~ 1e-11 of the particle size (fourth-order stencil with h = 3e-5 max(a, b, c), truncation
-below that), the normal inherits that times the curvature ratio (~10 for blocky edges), and overlaps are
-stationary in the tangential point error, so they are exact to round-off times |p_A - p_B| / size. Each
-tolerance below keeps a margin of about 100 over that budget, never fitted to the measured errors.
+below that), the normal inherits that times the curvature ratio (~10 for blocky edges), and the overlap is
+stationary in the point errors: it moves only by the normal error times the small tangential part of
+p_A - p_B. Each tolerance below keeps a margin of 20-100 over that budget (stated per test), never fitted to
+the measured errors.
 """
 
 from __future__ import annotations
@@ -78,9 +79,7 @@ def test_gauge_on_surface_and_gradient(mn):
     np.testing.assert_allclose(nr.gauge(2.5 * p, abc, mn), 2.5 * nr.gauge(p, abc, mn), rtol=1e-13)
     g = nr.gauge_grad(p, abc, mn)
     h = 1e-6
-    fd = np.stack(
-        [(nr.gauge(p + h * e, abc, mn) - nr.gauge(p - h * e, abc, mn)) / (2 * h) for e in np.eye(3)], axis=-1
-    )
+    fd = np.stack([(nr.gauge(p + h * e, abc, mn) - nr.gauge(p - h * e, abc, mn)) / (2 * h) for e in np.eye(3)], axis=-1)
     np.testing.assert_allclose(g, fd, atol=1e-7 * np.abs(g).max())
     # Euler's relation for a degree-1 homogeneous function: p . grad N = N (exact identity, round-off).
     np.testing.assert_allclose(np.einsum("ki,ki->k", p, g), nr.gauge(p, abc, mn), rtol=1e-12)
@@ -114,9 +113,7 @@ def test_sphere_sphere_closed_form():
     xa = rng.uniform(-2, 2, (K, 3))
     xb = xa + d[:, None] * u
     qa, qb = nr.random_quaternions(rng, K), nr.random_quaternions(rng, K)
-    r = nr.contact_geometry(
-        xa, qa, np.repeat(ra[:, None], 3, 1), (2, 2), xb, qb, np.repeat(rb[:, None], 3, 1), (2, 2)
-    )
+    r = nr.contact_geometry(xa, qa, np.repeat(ra[:, None], 3, 1), (2, 2), xb, qb, np.repeat(rb[:, None], 3, 1), (2, 2))
     np.testing.assert_allclose(r["overlap"], ra + rb - d, atol=1e-10)
     np.testing.assert_allclose(r["normal"], u, atol=1e-9)
     np.testing.assert_allclose(r["p_a"], xa + ra[:, None] * u, atol=1e-9)
@@ -142,17 +139,23 @@ def _aligned_pairs(rng, K, mn_a, mn_b):
     return xa, q, abc_a, mn_a, xb, q.copy(), abc_b, mn_b, reach - d, np.einsum("kij,kj->ki", R, e)
 
 
-@pytest.mark.parametrize("mn_a, mn_b", [((2, 2), (2, 2)), ((2, 2), (3, 3)), ((4, 8), (2.5, 6.5))])
-def test_aligned_axis_closed_form(mn_a, mn_b):
-    """Ellipsoids (and smooth superquadrics, m != n included) with parallel axes and centres on a common
-    principal axis, in a random common pose: the tangent planes at the axis vertices separate the scaled
-    bodies, so p_A, p_B are the vertices and overlap = a_A + a_B - d exactly (closed form), normal = the
-    axis. Same 1e-10 overlap budget as the sphere test; normals 1e-8 (curvatures up to ~10x larger)."""
+@pytest.mark.parametrize(
+    "mn_a, mn_b, normal_tol",
+    [((2, 2), (2, 2), 1e-8), ((2, 2), (3, 3), 1e-8), ((4, 8), (2.5, 6.5), 1e-7)],
+)
+def test_aligned_axis_closed_form(mn_a, mn_b, normal_tol):
+    """Ellipsoids (and superquadrics, m != n included) with parallel axes and centres on a common principal
+    axis, in a random common pose: the tangent planes at the axis vertices separate the scaled bodies, so p_A,
+    p_B are the vertices and overlap = a_A + a_B - d exactly (closed form), normal = the axis. Overlap: the
+    1e-10 budget of the sphere test. Normal: 1e-8 where one body is an ellipsoid (quadratic objective,
+    ~1e-11 point budget times curvature ratios ~10-100); where both vertices are flat (exponents >= 2.5 in
+    every direction) the objective grows like |s|^2.5, values resolve s only to ~a (60 eps)^(1/2.5) ~ 3e-6 a
+    and the normal tilts by ~(s/a)^1.5 ~ 5e-9, so 1e-7."""
     rng = np.random.default_rng(3)
     xa, qa, abc_a, mn_a, xb, qb, abc_b, mn_b, overlap, n = _aligned_pairs(rng, 200, mn_a, mn_b)
     r = nr.contact_geometry(xa, qa, abc_a, mn_a, xb, qb, abc_b, mn_b)
     np.testing.assert_allclose(r["overlap"], overlap, atol=1e-10)
-    np.testing.assert_allclose(r["normal"], n, atol=1e-8)
+    np.testing.assert_allclose(r["normal"], n, atol=normal_tol)
     np.testing.assert_array_equal(r["in_contact"], overlap > 0)
 
 

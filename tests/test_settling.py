@@ -146,7 +146,8 @@ D_EQ = 0.01
 STEPS_PER_CONTACT = 40
 """Time steps per shortest Hertz contact at the largest impact speed."""
 V_IMPACT = 0.8
-"""Upper bound of the impact speeds of the run [m/s] (measured peak particle speed 0.71 m/s)."""
+"""Impact speed that sets the time step [m/s]: above the largest particle speed of the run (measured 0.71).
+A pair's approach speed can exceed it, but t_c ~ v^(-1/5), so even twice this speed leaves 35 steps."""
 
 
 def _contact_time_min(shape: Superquadric, mat: Material) -> float:
@@ -172,9 +173,7 @@ def _energy_terms(solver: Solver, model: Model, state: State) -> dict[str, float
     e = energies(model, state)
     pc = int(solver.pairs.pair_count.numpy()[0])
     touching = solver.contacts.status.numpy()[:pc] == 1
-    e["elastic_pairs"] = float(
-        np.sum(solver.contacts.elastic_energy.numpy()[:pc][touching].astype(np.float64))
-    )
+    e["elastic_pairs"] = float(np.sum(solver.contacts.elastic_energy.numpy()[:pc][touching].astype(np.float64)))
     e["elastic_walls"] = float(np.sum(solver.walls.elastic.numpy().astype(np.float64)))
     e["kinetic"] = e["kinetic_translational"] + e["kinetic_rotational"]
     e["balance"] = e["total"] + e["elastic_pairs"] + e["elastic_walls"]
@@ -194,7 +193,9 @@ def test_settling_energy_balance(device):
     to ``dt / t_c,min`` = 1/40 of the released energy ``U_0 - U``: symplectic Euler's energy error is
     O(dt / t_c) per impact (module docstring of test_chung_ooi), and every joule released passes through the
     contacts, none of which lasts fewer than 40 steps (``t_c,min`` at an impact speed above the run's largest
-    particle speed). The run ends at rest, defined as K / U_0 < 1e-4 (an rms speed of about 1 cm/s here) at
+    particle speed). Measured, the residual is first order in dt, as this argument says (2.9 %, 1.4 % and
+    0.7 % of the released energy at t_c,min / 19, / 38 and / 76), i.e. truncation error rather than a leak in
+    the bookkeeping. The run ends at rest, defined as K / U_0 < 1e-4 (an rms speed of about 1 cm/s here) at
     two consecutive checks ~23 ms apart, which must happen within 0.9 s of simulated time. No narrow-phase
     solve may fail.
     """

@@ -237,9 +237,7 @@ def test_blockiness_none_for_mixed_exponents() -> None:
 # ------------------------------------------------------------------------------------------------------------
 # Bounding radius
 
-RB_SHAPES = [
-    Superquadric.from_aspect(A, B, 1.0) for A in (1 / 3, 0.5, 1.0, 2.0, 3.0) for B in (2, 3, 4, 6, 8)
-] + [
+RB_SHAPES = [Superquadric.from_aspect(A, B, 1.0) for A in (1 / 3, 0.5, 1.0, 2.0, 3.0) for B in (2, 3, 4, 6, 8)] + [
     Superquadric(1.0, 1.5, 2.0, 6.0, 3.0),
     Superquadric(1.0, 0.7, 0.4, 3.0, 8.0),
     Superquadric(0.4, 1.0, 0.9, 2.0, 5.0),
@@ -247,9 +245,7 @@ RB_SHAPES = [
 ]
 
 
-@pytest.mark.parametrize(
-    "s", RB_SHAPES, ids=[f"{s.a:.3g}-{s.b:.3g}-{s.c:.3g}-m{s.m:g}-n{s.n:g}" for s in RB_SHAPES]
-)
+@pytest.mark.parametrize("s", RB_SHAPES, ids=[f"{s.a:.3g}-{s.b:.3g}-{s.c:.3g}-m{s.m:g}-n{s.n:g}" for s in RB_SHAPES])
 def test_bounding_radius_vs_dense_search(s: Superquadric) -> None:
     """Reference: float64 dense search of |x| over the surface (400 x 800 parametric grid per octant plus
     zooming refinement to a ~4e-17 rad cell; see ``surface_max``). The search returns true surface points,

@@ -492,9 +492,7 @@ def test_gauge_and_shape_F(case):
     _check("N (gauge_grad)", np.abs(r["Ng"] - N), tol * N)
     _check("N (gauge_hess)", np.abs(r["Nh"] - N), tol * N)
     _check("F", np.abs(r["F"] - (S - 1.0)), tol * S + EPS32 * np.abs(S - 1.0))
-    on = (ds["grp"] == SURFACE) | (
-        (ds["grp"] == AXIS) & np.isclose(np.linalg.norm(ds["p"] / ds["abc"], axis=1), 1)
-    )
+    on = (ds["grp"] == SURFACE) | ((ds["grp"] == AXIS) & np.isclose(np.linalg.norm(ds["p"] / ds["abc"], axis=1), 1))
     _check("N on the surface", np.abs(r["N"][on] - 1.0), tol)
 
 
@@ -592,9 +590,7 @@ def test_mean_curvature_parametric(case):
     scale = Hs.max(axis=(1, 2)) / np.linalg.norm(g, axis=1)
     _check("parametric vs implicit (float64)", np.abs(kpar - kimp), 1e-9 * scale)
     if mn == (2.0, 2.0):
-        _check(
-            "parametric vs ellipsoid closed form", np.abs(kpar - ellipsoid_curvature(p64, abc)), 1e-9 * scale
-        )
+        _check("parametric vs ellipsoid closed form", np.abs(kpar - ellipsoid_curvature(p64, abc)), 1e-9 * scale)
     _check("K vs parametric", np.abs(r["K"][on] - kpar), _curv_tol(mn, Hs, g, kpar))
     assert np.all(r["K"][on] <= _curv_tol(mn, Hs, g, kpar)), "K must be <= 0 on a convex surface"
 

@@ -10,10 +10,10 @@ Layout of ``result.h5`` (the user-facing contract, ``interfaces.md``):
 - ``/metrics`` attributes; file attributes ``sqwarp_version``, ``warp_version``, ``device``, ``config``.
 
 Crash safety: the file is written with HDF5's default (earliest) file-format bounds on purpose. With
-``libver="latest"`` (superblock v3) HDF5 marks the file "open for write" and a killed writer leaves a file that
-cannot be reopened without ``h5clear``; with the default superblock a file flushed with ``H5Fflush`` stays
-readable after ``SIGKILL`` (tested in ``tests/test_io.py``). Readers of a file that is still being written (e.g.
-``sqwarp render`` on a running run) should use :func:`open_result`, which disables HDF5 file locking.
+``libver="latest"`` (superblock v3) HDF5 marks the file "open for write" and a killed writer leaves a file
+that cannot be reopened without ``h5clear``; with the default superblock a file flushed with ``H5Fflush``
+stays readable after ``SIGKILL`` (tested in ``tests/test_io.py``). Readers of a file that is still being
+written (e.g. ``sqwarp render`` on a running run) should use :func:`open_result` (HDF5 file locking off).
 
 Checkpoints and prepared columns are replaced atomically (written to ``path + ".tmp"``, fsynced, then
 ``os.replace``), so a crash never leaves a half-written checkpoint in place of the previous one.
@@ -111,7 +111,14 @@ def open_result(path: str | os.PathLike):
     """
     import h5py
 
-    return h5py.File(path, "r", locking=False)
+    try:
+        return h5py.File(path, "r", locking=False)
+    except OSError as exc:
+        # the same process already has the file open with locking on (e.g. a ResultWriter): HDF5 then wants
+        # matching flags and shares the open file
+        if "locking" not in str(exc):
+            raise
+        return h5py.File(path, "r")
 
 
 class ResultWriter:
@@ -122,11 +129,11 @@ class ResultWriter:
         particles: Per-particle constants: ``semi_axes`` (N, 3) [m], ``exponents`` (N, 2), ``mass`` (N,) [kg],
             ``inertia`` (N, 3) [kg m^2] (principal, body frame). Stored as float64. Optional with
             ``mode="a"`` on an existing file (then, if given, checked against the stored ones).
-        attrs: File attributes; ``sqwarp_version``, ``warp_version``, ``device`` and ``config`` (resolved config,
-            TOML text) are required when a new file is created. Further keys are stored too.
+        attrs: File attributes; ``sqwarp_version``, ``warp_version``, ``device`` and ``config`` (resolved
+            config, TOML text) are required when a new file is created. Further keys are stored too.
         series_names: Names of the ``/series`` datasets (sequence of names, or mapping name -> dtype). The
-            required names (:data:`REQUIRED_SERIES`) are always included. Default dtypes: int64 for names ending
-            in ``_count``, ``_failures`` or ``_fallbacks``, float64 otherwise.
+            required names (:data:`REQUIRED_SERIES`) are always included. Default dtypes: int64 for names
+            ending in ``_count``, ``_failures`` or ``_fallbacks``, float64 otherwise.
         mode: ``"w"`` create (truncating an existing file), ``"a"`` append to an existing file (resume; it is
             created as with ``"w"`` if missing).
         series_flush_every: Flush the file after every this many :meth:`append_series` calls (frames, metrics
@@ -190,8 +197,7 @@ class ResultWriter:
                 if parts is not None:
                     if len(parts["mass"]) != self.n_particles:
                         raise ValueError(
-                            f"{self.path} holds {self.n_particles} particles, the given constants "
-                            f"{len(parts['mass'])}"
+                            f"{self.path} holds {self.n_particles} particles, the given constants {len(parts['mass'])}"
                         )
                     for k, a in parts.items():
                         if not np.array_equal(f["particles"][k][...], a):
@@ -278,7 +284,7 @@ class ResultWriter:
         """
         n = self.n_particles
         data = {}
-        for (k, tail), a in zip(FRAME_FIELDS.items(), (x, q, v, w)):
+        for (k, tail), a in zip(FRAME_FIELDS.items(), (x, q, v, w), strict=True):
             a = np.asarray(a, dtype=np.float32)
             if a.shape != (n, *tail):
                 raise ValueError(f"frame {k} must have shape {(n, *tail)}, got {a.shape}")
@@ -318,7 +324,7 @@ class ResultWriter:
             self.flush()
 
     def truncate_after(self, time: float, *, atol: float = 0.0) -> None:
-        """Drop the frames and series samples with time > ``time + atol`` (resume from a checkpoint at ``time``).
+        """Drop frames and series samples with time > ``time + atol`` (resume from a checkpoint at ``time``).
 
         Assumes non-decreasing times (as written by a run). Also trims /series datasets left longer than
         ``/series/time`` by an interrupted :meth:`append_series`.
@@ -351,7 +357,7 @@ class ResultWriter:
     def write_group_arrays(
         self, group: str, arrays: Mapping[str, np.ndarray], attrs: Mapping[str, Any] | None = None
     ) -> None:
-        """Write (or replace) datasets in ``group`` (e.g. ``"orientation_histogram"`` or ``"fields/velocity"``).
+        """Write (or replace) datasets in ``group`` (e.g. ``"orientation_histogram"``, ``"fields/velocity"``).
 
         Args:
             group: Group path, relative to the file root (created if missing).
@@ -370,7 +376,7 @@ class ResultWriter:
         self.flush()
 
     def flush(self) -> None:
-        """Flush HDF5 buffers to disk (the file is then readable as of this point even if the process dies)."""
+        """Flush HDF5 buffers to disk (the file is then readable as of now even if the process dies)."""
         self._f.flush()
         self._series_pending = 0
 
@@ -389,7 +395,7 @@ class ResultWriter:
 
 # ---------------------------------------------------------------------- atomic array files
 def _write_arrays_atomic(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], attrs: Mapping[str, Any]):
-    """Write ``arrays`` (keys may contain "/" for groups) and ``attrs`` to ``path`` via tmp + fsync + replace."""
+    """Write ``arrays`` ("/" in keys makes groups) and ``attrs`` to ``path`` via tmp + fsync + replace."""
     import h5py
 
     path = Path(path)
@@ -444,8 +450,9 @@ def write_checkpoint(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], 
 
     Args:
         path: Output file (``checkpoint.h5``).
-        arrays: ``{name: array}``, stored bit-exactly with their dtypes and shapes ("/" in a name makes groups).
-        meta: JSON-serialisable values (numpy scalars/arrays are converted), stored as one JSON string attribute.
+        arrays: ``{name: array}``, stored bit-exactly with dtypes and shapes ("/" in a name makes groups).
+        meta: JSON-serialisable values (numpy scalars/arrays are converted), stored as one JSON string
+            attribute.
 
     Raises:
         TypeError: a meta value is not JSON-serialisable.
@@ -458,8 +465,8 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dic
     """Read a file written by :func:`write_checkpoint`.
 
     Returns:
-        ``(arrays, meta)``: the arrays exactly as written, and the meta dict (JSON round trip: tuples come back
-        as lists).
+        ``(arrays, meta)``: the arrays exactly as written, and the meta dict (JSON round trip: tuples come
+        back as lists).
     """
     arrays, attrs = _read_arrays(path)
     return arrays, json.loads(attrs.get("meta", "{}"))
@@ -502,7 +509,7 @@ def write_prepared(
     """
     arrays = {}
     n = None
-    for k, a in zip(_PREPARED_SHAPES, (x, q, v, w, semi_axes, exponents)):
+    for k, a in zip(_PREPARED_SHAPES, (x, q, v, w, semi_axes, exponents), strict=True):
         a = np.asarray(a)
         n = a.shape[0] if n is None and a.ndim == 2 else n
         if a.shape != (n, _PREPARED_SHAPES[k]):

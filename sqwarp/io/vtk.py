@@ -1,11 +1,11 @@
 # SPDX-License-Identifier: Apache-2.0
 """VTK XML output for ParaView, written with NumPy only (no ``vtk`` import).
 
-- :func:`write_vtp`: one PolyData file per frame, a point (and a vertex cell) per particle centre with point data
-  ``quaternion`` (4, x y z w), ``semi_axes`` (3) [m], ``exponents`` (2), ``velocity`` (3) [m/s], ``speed`` (1)
-  [m/s], ``angular_velocity`` (3) [rad/s] (in ParaView, draw them with a glyph filter);
-- :func:`superquadric_mesh` / :func:`write_mesh_vtp`: triangulated superquadric surfaces of all particles in one
-  PolyData, with per-vertex ``speed`` and ``particle_id``.
+- :func:`write_vtp`: one PolyData file per frame, a point (and a vertex cell) per particle centre with point
+  data ``quaternion`` (4, x y z w), ``semi_axes`` (3) [m], ``exponents`` (2), ``velocity`` (3) [m/s],
+  ``speed`` (1) [m/s], ``angular_velocity`` (3) [rad/s] (in ParaView, draw them with a glyph filter);
+- :func:`superquadric_mesh` / :func:`write_mesh_vtp`: triangulated superquadric surfaces of all particles in
+  one PolyData, with per-vertex ``speed`` and ``particle_id``.
 - :func:`write_pvd` and :class:`VtkSeries`: the ``.pvd`` collection that makes the frames a time series.
 
 Binary output is VTK's inline base64 format (``format="binary"``, little endian, UInt64 size header), which
@@ -91,9 +91,7 @@ def _polydata_xml(
         f'<Piece NumberOfPoints="{n}" NumberOfVerts="{nverts}" NumberOfLines="0" NumberOfStrips="0" '
         f'NumberOfPolys="{npolys}">'
     )
-    attr = "".join(
-        f' {k}="{v}"' for k, v in (("Scalars", scalars), ("Vectors", vectors)) if v is not None
-    )
+    attr = "".join(f' {k}="{v}"' for k, v in (("Scalars", scalars), ("Vectors", vectors)) if v is not None)
     parts.append(f"<PointData{attr}>")
     for name, a in point_data.items():
         ncomp = 1 if a.ndim == 1 else a.shape[1]
@@ -256,10 +254,10 @@ def superquadric_mesh(
     x: np.ndarray | None = None,
     resolution: int = 12,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Closed triangle meshes of superquadric surfaces (signed-power parametrisation, see the module docstring).
+    """Closed triangle meshes of superquadric surfaces (signed-power parametrisation, module docstring).
 
-    Each particle gets ``2 + (resolution - 1) 2 resolution`` vertices (a single vertex at each pole, so the mesh
-    is closed and has no degenerate triangles) and ``4 resolution (resolution - 1)`` triangles.
+    Each particle gets ``2 + (resolution - 1) 2 resolution`` vertices (a single vertex at each pole, so the
+    mesh is closed and has no degenerate triangles) and ``4 resolution (resolution - 1)`` triangles.
 
     Args:
         semi_axes: (N, 3) or (3,) [m].
@@ -326,8 +324,8 @@ def write_mesh_vtp(
 ) -> Path:
     """Write all particles' superquadric surface meshes as one PolyData (triangles).
 
-    Point data: ``speed`` [m/s] (float32, the particle's speed at each of its vertices; zeros if ``v`` is None)
-    and ``particle_id`` (int32).
+    Point data: ``speed`` [m/s] (float32, the particle's speed at each of its vertices; zeros if ``v`` is
+    None) and ``particle_id`` (int32).
 
     Args:
         path: Output ``.vtp`` file.
@@ -437,7 +435,7 @@ class VtkSeries:
     write_frame = write
 
     def truncate_after(self, time: float, *, atol: float = 0.0) -> None:
-        """Forget (and delete) frames with time > ``time + atol``; the next :meth:`write` continues after them."""
+        """Forget (and delete) frames with time > ``time + atol``; the next :meth:`write` follows them."""
         limit = float(time) + float(atol)
         for entries, pvd in ((self.entries, self.pvd_path), (self.mesh_entries, self.mesh_pvd_path)):
             keep = [e for e in entries if e[0] <= limit]

@@ -4,8 +4,9 @@ and gate removal.
 
 Deposition (``deposit``), as the paper does it:
 
-1. generate non-overlapping particles on a lattice left of the gate, up to ``column.fill_factor`` x the target
-   height, with random or prescribed long-axis orientation (rotation about y from the +x axis);
+1. generate non-overlapping particles on a lattice left of the gate (bounding spheres apart), ``fill_factor`` x
+   as many as a random close packing (phi = 0.62) of the target column holds, with random or prescribed long-axis
+   orientation (rotation about y from the +x axis); the lattice may stand taller than the box;
 2. lock rotation, set particle and wall friction to 0, settle to equilibrium;
 3. trim: delete particles whose top is above the target height ``column.height``; settle again (still locked,
    frictionless);
@@ -28,6 +29,8 @@ import numpy as np
 from sqwarp.config import Config, column_shape
 from sqwarp.model import Material, Model, PlaneWall
 
+PHI_RCP = 0.62
+"""Packing fraction used to size the generated lattice (about random close packing)."""
 GATE = 5
 """Index of the gate in the wall list of a column scene."""
 WALL_NAMES = ("floor", "x_lo", "x_hi", "y_lo", "y_hi", "gate")
@@ -50,6 +53,22 @@ def material_from_config(cfg: Config) -> Material:
         curvature_radius_max=m["curvature_radius_max"],
         rolling_friction=m["rolling_friction"],
     )
+
+
+def tube_walls(cfg: Config) -> list[PlaneWall]:
+    """Floor, the box's side walls (far from the tube) and the tube (a cylinder wall, index GATE) centred in the
+    domain with its lower end on the floor."""
+    from sqwarp.model import CylinderWall
+
+    Lx, Ly, _ = cfg.sections["domain"]["size"]
+    walls = column_walls(cfg)[:GATE]
+    walls.append(CylinderWall((0.5 * Lx, 0.5 * Ly, 0.0), 0.5 * cfg.sections["tube"]["diameter"], name="tube"))
+    return walls
+
+
+def scene_walls(cfg: Config) -> list[PlaneWall]:
+    """The walls of a column or tube run (the gate or tube is wall ``GATE``)."""
+    return tube_walls(cfg) if cfg.sections["run"]["kind"] == "tube" else column_walls(cfg)
 
 
 def column_walls(cfg: Config) -> list[PlaneWall]:
@@ -118,7 +137,11 @@ def _build(cfg: Config, shapes, x, q, v, w, device, *, material: Material, lock:
     from sqwarp.state import State
 
     model = Model.from_shapes(
-        shapes, material=material, device=device, gravity=cfg.sections["domain"]["gravity"], walls=column_walls(cfg)
+        shapes,
+        material=material,
+        device=device,
+        gravity=cfg.sections["domain"]["gravity"],
+        walls=scene_walls(cfg),
     )
     model.lock_rotation = lock
     state = State(len(shapes), device)
@@ -137,22 +160,46 @@ def deposit(cfg: Config, device: str, progress: Callable | None = None) -> Prepa
     """Prepare the column (module docstring). Returns the settled state and a report with the stage times,
     final kinetic/potential ratios, the particle count, packing fraction and long-axis orientation histogram."""
     from sqwarp.metrics import axis_extents, long_axis_angles, orientation_histogram
-    from sqwarp.scene.packing import lattice_pack
+    from sqwarp.scene.packing import lattice_capacity, lattice_pack
 
     shape = column_shape(cfg)
-    col = cfg.sections["column"]
-    Ly = cfg.sections["domain"]["size"][1]
+    Lx, Ly, _ = cfg.sections["domain"]["size"]
     rng = np.random.default_rng(cfg.sections["run"]["seed"])
-    orient = col["orientation"]
-    x, q = lattice_pack(
-        shape,
-        (0.0, 0.0, 0.0),
-        (col["length"], Ly, col["height"] * col["fill_factor"]),
-        rng=rng,
-        orientation=orient,
-        spacing_factor=col["spacing_factor"],
-        jitter=0.3,
+    tube = cfg.sections["run"]["kind"] == "tube"
+    if tube:
+        t = cfg.sections["tube"]
+        Rt = 0.5 * t["diameter"]
+        height, fill, orient, spacing = t["height"], t["fill_factor"], "random", 1.03
+        lo = (0.5 * Lx - Rt, 0.5 * Ly - Rt, 0.0)
+        hi = (0.5 * Lx + Rt, 0.5 * Ly + Rt, height)
+    else:
+        col = cfg.sections["column"]
+        height, fill, orient, spacing = (
+            col["height"],
+            col["fill_factor"],
+            col["orientation"],
+            col["spacing_factor"],
+        )
+        lo, hi = (0.0, 0.0, 0.0), (col["length"], Ly, height)
+    # enough lattice layers for fill x the particles a random close packing (phi ~ 0.62) of the target column
+    # holds; the lattice may reach above the box (it has no lid): the particles fall together as one block
+    footprint = math.pi * Rt**2 if tube else (hi[0] - lo[0]) * (hi[1] - lo[1])
+    n_target = int(math.ceil(fill * PHI_RCP * footprint * height / shape.volume))
+    nx, ny, _ = lattice_capacity(
+        shape.bounding_radius, lo, (hi[0], hi[1], lo[2] + 1.0), spacing_factor=spacing, jitter=0.3
     )
+    per_layer = nx * ny
+    if tube:
+        per_layer = max(1, int(per_layer * math.pi / 4.0))
+    layers = int(math.ceil(n_target / max(per_layer, 1))) + 1
+    top = (layers + 1) * 2.0 * shape.bounding_radius * spacing
+    x, q = lattice_pack(shape, lo, (hi[0], hi[1], top), rng=rng, orientation=orient, spacing_factor=spacing, jitter=0.3)
+    if tube:
+        # keep the lattice sites whose bounding sphere lies inside the tube
+        r = np.hypot(x[:, 0] - 0.5 * Lx, x[:, 1] - 0.5 * Ly)
+        inside = r + shape.bounding_radius <= Rt
+        x, q = x[inside], q[inside]
+    x, q = x[:n_target], q[:n_target]
     n0 = len(x)
     zeros = np.zeros_like(x)
     run_mat = material_from_config(cfg)
@@ -167,11 +214,11 @@ def deposit(cfg: Config, device: str, progress: Callable | None = None) -> Prepa
     semi = np.tile([shape.a, shape.b, shape.c], (len(x), 1))
     expo = np.tile([shape.m, shape.n], (len(x), 1))
     top = x[:, 2] + axis_extents(q, semi, expo)[:, 2]
-    keep = top <= col["height"]
+    keep = top <= height
     x, q = x[keep], q[keep]
     n = len(x)
     if n == 0:
-        raise RuntimeError("no particle left below column.height after the first settling stage")
+        raise RuntimeError("no particle left below the target height after the first settling stage")
     model, state, solver = _build(
         cfg, [shape] * n, x, q, np.zeros_like(x), np.zeros_like(x), device, material=frictionless, lock=True
     )
@@ -189,7 +236,8 @@ def deposit(cfg: Config, device: str, progress: Callable | None = None) -> Prepa
     expo = expo[: len(x)]
     ext = axis_extents(q, semi, expo)
     H_c = float(np.max(x[:, 2] + ext[:, 2]))
-    phi = n * shape.volume / (col["length"] * Ly * H_c)
+    footprint = math.pi * Rt**2 if tube else cfg.sections["column"]["length"] * Ly
+    phi = n * shape.volume / (footprint * H_c)
     ang = long_axis_angles(q, semi)
     counts, edges = orientation_histogram(ang)
     report = {

@@ -49,9 +49,7 @@ def _as_rng(rng: np.random.Generator | int | None) -> np.random.Generator:
     raise ValueError(f"rng must be a numpy.random.Generator or an integer seed, got {type(rng).__name__}")
 
 
-def _as_box(
-    region_lo: Sequence[float], region_hi: Sequence[float], what: str
-) -> tuple[np.ndarray, np.ndarray]:
+def _as_box(region_lo: Sequence[float], region_hi: Sequence[float], what: str) -> tuple[np.ndarray, np.ndarray]:
     lo = np.asarray(region_lo, np.float64)
     hi = np.asarray(region_hi, np.float64)
     if lo.shape != (3,) or hi.shape != (3,):
@@ -59,9 +57,7 @@ def _as_box(
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise ValueError(f"{what} corners must be finite, got {lo.tolist()} and {hi.tolist()}")
     if not np.all(hi > lo):
-        raise ValueError(
-            f"{what} is empty: need hi > lo in every component, got lo={lo.tolist()}, hi={hi.tolist()}"
-        )
+        raise ValueError(f"{what} is empty: need hi > lo in every component, got lo={lo.tolist()}, hi={hi.tolist()}")
     return lo, hi
 
 
@@ -71,9 +67,7 @@ def _shape_list(shape_or_shapes: Superquadric | Sequence[Superquadric]) -> tuple
         return [shape_or_shapes], True
     shapes = list(shape_or_shapes)
     if not all(isinstance(s, Superquadric) for s in shapes):
-        raise ValueError(
-            "shape_or_shapes must be a Superquadric or a sequence of Superquadric (one per particle)"
-        )
+        raise ValueError("shape_or_shapes must be a Superquadric or a sequence of Superquadric (one per particle)")
     return shapes, False
 
 
@@ -237,9 +231,7 @@ def lattice_pack(
     if isinstance(orientation, str):
         if orientation != "random":
             raise ValueError(f'orientation must be "random", an angle [deg] or None, got {orientation!r}')
-    elif orientation is not None and (
-        isinstance(orientation, bool) or not isinstance(orientation, numbers.Real)
-    ):
+    elif orientation is not None and (isinstance(orientation, bool) or not isinstance(orientation, numbers.Real)):
         raise ValueError(f'orientation must be "random", an angle [deg] or None, got {orientation!r}')
     oj = float(orientation_jitter_deg)
     if not (math.isfinite(oj) and oj >= 0.0):
@@ -396,9 +388,7 @@ def check_no_overlap(
     if quats is not None:
         q = np.asarray(quats, np.float64)
         if q.shape != (n, 4) or not np.all(np.isfinite(q)) or np.any(np.linalg.norm(q, axis=1) == 0.0):
-            raise ValueError(
-                f"quats must be (N, 4) = ({n}, 4) finite non-zero quaternions, got shape {q.shape}"
-            )
+            raise ValueError(f"quats must be (N, 4) = ({n}, 4) finite non-zero quaternions, got shape {q.shape}")
     radii = shp[0].bounding_radius if single else np.array([s.bounding_radius for s in shp])
     return len(overlapping_pairs(x, radii)) == 0
 
