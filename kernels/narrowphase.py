@@ -105,9 +105,9 @@ def _make_solver(fa, fb):
         fy = fb.gauge(M * y + t, abcB, mnB)
         amin = wp.min(abcA[0], wp.min(abcA[1], abcA[2]))
         trust = 0.5 * amin
-        conv = 0
-        it = 0
-        done = 0
+        conv = int(0)
+        it = int(0)
+        done = int(0)
         while done == 0:
             NA, gA, HA = fa.gauge_hess(y, abcA, mnA)
             NB, gB, HB = fb.gauge_hess(M * y + t, abcB, mnB)
@@ -137,7 +137,7 @@ def _make_solver(fa, fb):
                 disc = wp.sqrt(wp.max(0.25 * tr * tr - det, 0.0))
                 lmin = 0.5 * tr - disc
                 floor = 1.0e-3 * (wp.abs(h11) + wp.abs(h22)) + 1.0e-6 * gfn / amin
-                mu = 0.0
+                mu = float(0.0)
                 if lmin < floor:
                     mu = floor - lmin
                 a11 = h11 + mu
@@ -150,9 +150,9 @@ def _make_solver(fa, fb):
                     s1 = s1 * trust / sn
                     s2 = s2 * trust / sn
                 slope = r1 * s1 + r2 * s2
-                alpha = 1.0
-                accepted = 0
-                k = 0
+                alpha = float(1.0)
+                accepted = int(0)
+                k = int(0)
                 yt = y
                 ft = fy
                 # Armijo backtracking on f itself; the 8 eps |f| allowance absorbs float32 noise in f near the
@@ -218,12 +218,12 @@ def _make_deepest(spec, general, settings: NarrowphaseSettings):
             if spec.gauge(M * yw1 + t, abcB, mnB) < spec.gauge(M * y0 + t, abcB, mnB):
                 y0 = yw1
         y, conv, it, fy = solve_spec(y0, abcA, mnA, abcB, mnB, M, t, MAX_IT, TOL, TOL_STALL)
-        fb = 0
+        fb = int(0)
         if conv == 0:
             # homotopy from the volume-equivalent spheres, whose deepest point is on the centre line
             fb = 1
             yh = wp.normalize(c) * rA
-            k = 0
+            k = int(0)
             while k < STAGES:  # a dynamic loop: unrolling would inline the solver once per stage
                 s = float(k + 1) / float(STAGES)
                 abcA_k, mnA_k = _lerp_shape(abcA, mnA, rA, s)
@@ -336,7 +336,7 @@ def make_narrowphase_kernel(exponents: tuple[float, float] | None, settings: Nar
         pa = xa + RA * ya
         pb = xb + RB * yb
         delta = wp.dot(pa - pb, n)
-        fl = 0
+        fl = int(0)
         if fba + fbb > 0:
             fl = FLAG_FALLBACK
             wp.atomic_add(stats, STAT_FALLBACKS, 1)

@@ -264,7 +264,7 @@ def _build(m: float | None, n: float | None, equal: bool, name: str) -> ShapeFun
         hxx = ne * ((ne - me) * wu * xu * (Xm2 * X) + (me - 1.0) * wu * Xm2) / (abc[0] * abc[0])
         hyy = ne * ((ne - me) * wu * yu * (Ym2 * Y) + (me - 1.0) * wu * Ym2) / (abc[1] * abc[1])
         hzz = ne * (ne - 1.0) * Zn2 / (abc[2] * abc[2])
-        hxy = 0.0
+        hxy = float(0.0)
         if wp.static(not EQUAL):
             hxy = ne * (ne - me) * wu * xu * (Ym2 * Y) * wp.sign(p[0]) * wp.sign(p[1]) / (abc[0] * abc[1])
         HS = wp.mat33(hxx, hxy, 0.0, hxy, hyy, 0.0, 0.0, 0.0, hzz)

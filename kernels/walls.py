@@ -71,12 +71,12 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
         rb = bounding_radius[i]
         fsum = wp.vec3(0.0)
         tsum = wp.vec3(0.0)
-        dsum = 0.0
+        dsum = float(0.0)
         for k in range(nw):
             h = i * nw + k
             nrm = wall_normal[k]
             P = wall_point[k]
-            touching = 0
+            touching = int(0)
             cyl = wall_kind[k] == KIND_CYLINDER
             Rc = wall_radius[k]
             rel = xi_ - P

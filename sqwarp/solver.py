@@ -118,6 +118,7 @@ class Solver:
         self._bad = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._graph = None
         self._graph_state = None
+        self.graph_error: str | None = None
         self._built = False
         self.diagnostics = Diagnostics()
         self.update_material()
@@ -216,11 +217,26 @@ class Solver:
     def _run_block(self, state: State, steps: int) -> None:
         if self.use_graph and steps == self.check_interval:
             if self._graph is None or self._graph_state is not state:
-                with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:
+                # compile and load every module outside the capture (a first launch may not be captured)
+                self.step(state)
+                steps -= 1
+                try:
+                    with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:
+                        for _ in range(self.check_interval):
+                            self.step(state)
+                except Exception as exc:  # keep running uncaptured rather than fail the run
+                    self.use_graph = False
+                    self.graph_error = repr(exc)
                     for _ in range(steps):
                         self.step(state)
+                    return
                 self._graph = cap.graph
                 self._graph_state = state
+                # the first graph replay does this block's remaining steps exactly: run the graph only for full
+                # blocks, finish this one with direct launches
+                for _ in range(steps):
+                    self.step(state)
+                return
             wp.capture_launch(self._graph)
         else:
             for _ in range(steps):
