@@ -23,6 +23,8 @@ import time
 import numpy as np
 import warp as wp
 
+LAYERS = 12
+
 
 def parse_shape(tag: str) -> tuple[float, float]:
     """'A1-B2' -> (A, B); 'A0.333-B2' accepted."""
@@ -41,13 +43,24 @@ def build_case(A: float, B: float, n: int, device: str, *, d_eq: float = 3.17e-3
     from sqwarp.state import State
 
     shape = Superquadric.from_aspect(A, B, d_eq)
-    spacing = 2.04 * shape.bounding_radius
-    side = max(2, int(math.ceil((n / 2.0) ** (1.0 / 3.0))))  # footprint side in particles; height ~ 2 sides
-    L = side * spacing
-    H = (int(math.ceil(n / side**2)) + 1) * spacing
+    from sqwarp.scene.packing import lattice_capacity
+
+    sf, jit = 1.05, 0.8
+    # a wide, shallow bed (about LAYERS lattice layers): it settles after a short fall, so the timed steps see
+    # a dense, fully coordinated pack at any N without a long settling run
+    side = max(2, int(math.ceil(math.sqrt(n / LAYERS))))
+    pitch = 2.0 * shape.bounding_radius * sf
+    L = (side + 1) * pitch
+    H = L
+    while True:  # grow the height until the jittered lattice holds n sites
+        nx, ny, nz = lattice_capacity(shape.bounding_radius, (0, 0, 0), (L, L, H), spacing_factor=sf, jitter=jit)
+        if nx * ny * nz >= n:
+            break
+        H += pitch
     lo, hi = (0.0, 0.0, 0.0), (L, L, H)
     rng = np.random.default_rng(seed)
-    x, q = lattice_pack(shape, lo, hi, count=n, rng=rng, orientation="random", spacing_factor=1.02)
+    # jitter breaks the lattice symmetry (an unjittered stack of spheres settles into vertical chains)
+    x, q = lattice_pack(shape, lo, hi, count=n, rng=rng, orientation="random", spacing_factor=sf, jitter=jit)
     mat = Material(density=2500.0, youngs_modulus=1.0e6, poisson_ratio=0.2, restitution=0.5, friction=0.5)
     model = Model.from_shapes([shape] * n, material=mat, device=device, walls=box_walls(lo, hi))
     state = State(n, device)
@@ -106,22 +119,76 @@ def run_case(tag: str, n: int, device: str, steps: int, settle_steps: int) -> di
     }
 
 
+def time_example_dem(path: str | None, device: str, frames: int = 60) -> dict:
+    """Particle-steps/s of Warp's own ``example_dem.py`` (65,536 spheres, linear contact, graph-captured
+    64-substep frames) on ``device``, timed after warm-up with synchronisation: the baseline beside every figure.
+    ``path`` is the example file (the GPU staging drops Warp's examples, so it is carried separately)."""
+    import importlib.util
+
+    if path is None:
+        import warp.examples.core.example_dem as mod
+    else:
+        spec = importlib.util.spec_from_file_location("example_dem", path)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+    with wp.ScopedDevice(device):
+        ex = mod.Example(stage_path=None)
+        wp.config.quiet = True
+        for _ in range(5):
+            ex.step()
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        for _ in range(frames):
+            ex.step()
+        wp.synchronize_device(device)
+        wall = time.perf_counter() - t0
+    n = len(ex.x)
+    steps = frames * ex.sim_substeps
+    return {
+        "case": "warp example_dem",
+        "device_name": wp.get_device(device).name,
+        "warp_version": wp.__version__,
+        "N": n,
+        "steps": steps,
+        "wall_time_s": wall,
+        "particle_steps_per_s": n * steps / wall,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cuda:0" if wp.is_cuda_available() else "cpu")
     ap.add_argument("--n", type=int, nargs="+", default=[1000])
     ap.add_argument("--shapes", nargs="+", default=["A1-B2", "A1-B5"])
     ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--settle-steps", type=int, default=2000)
+    ap.add_argument("--settle-steps", type=int, default=6000)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    ap.add_argument(
+        "--baseline",
+        nargs="?",
+        const="",
+        default=None,
+        help="also time Warp's example_dem.py (optionally the path of the file)",
+    )
     args = ap.parse_args()
     wp.config.quiet = True
     wp.init()
     os.makedirs(args.out, exist_ok=True)
     rows = []
+    base = None
+    if args.baseline is not None:
+        base = time_example_dem(args.baseline or None, args.device)
+        print(
+            f"{base['device_name']:>24s} example_dem N={base['N']}  {base['particle_steps_per_s']:.3e} particle-steps/s"
+        )
+        with open(os.path.join(args.out, f"example_dem_{base['device_name'].replace(' ', '_')}.json"), "w") as fh:
+            json.dump(base, fh, indent=2)
     for n in args.n:
         for tag in args.shapes:
             r = run_case(tag, n, args.device, args.steps, args.settle_steps)
+            if base is not None:
+                r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
+                r["ratio_to_example_dem"] = r["particle_steps_per_s"] / base["particle_steps_per_s"]
             rows.append(r)
             name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}.json"
             with open(os.path.join(args.out, name), "w") as fh:
