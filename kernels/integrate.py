@@ -141,7 +141,7 @@ def make_integrate_kernel(lock_rotation: bool) -> wp.Kernel:
     Returns:
         A kernel launched over the N particles with inputs ``inv_mass`` (N,) float32 [1/kg], ``inertia`` (N,)
         vec3 [kg m^2], ``gravity`` vec3 [m/s^2], ``dt`` float32 [s], and in/out arrays
-        ``x``, ``q``, ``v``, ``w``, ``f``, ``t`` (``f`` and ``t`` are cleared).
+        ``x``, ``x_res``, ``q``, ``v``, ``w``, ``f``, ``t`` (``f`` and ``t`` are cleared).
     """
 
     @wp.kernel(module="unique")
@@ -152,6 +152,7 @@ def make_integrate_kernel(lock_rotation: bool) -> wp.Kernel:
         dt: float,
         # outputs
         x: wp.array(dtype=wp.vec3),
+        x_res: wp.array(dtype=wp.vec3),
         q: wp.array(dtype=wp.quat),
         v: wp.array(dtype=wp.vec3),
         w: wp.array(dtype=wp.vec3),
@@ -161,7 +162,13 @@ def make_integrate_kernel(lock_rotation: bool) -> wp.Kernel:
         tid = wp.tid()
         vn = v[tid] + dt * (f[tid] * inv_mass[tid] + gravity)
         v[tid] = vn
-        x[tid] = x[tid] + dt * vn
+        # compensated (Kahan) position update: the float32 rounding residual of x + dt v is carried to the next
+        # step, so motions below the float32 spacing of x per step (slow creep far from the origin) still move
+        xo = x[tid]
+        y = dt * vn + x_res[tid]
+        xn = xo + y
+        x_res[tid] = y - (xn - xo)
+        x[tid] = xn
 
         if wp.static(lock_rotation):
             w[tid] = wp.vec3(0.0)
@@ -213,7 +220,7 @@ def integrate_particles(model, state, dt: float, *, lock_rotation: bool | None =
         make_integrate_kernel(lock),
         dim=n,
         inputs=[model.inv_mass, model.inertia, wp.vec3(*model.gravity), float(dt)],
-        outputs=[state.x, state.q, state.v, state.w, state.f, state.t],
+        outputs=[state.x, state.x_res, state.q, state.v, state.w, state.f, state.t],
         device=state.x.device,
     )
 

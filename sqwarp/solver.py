@@ -197,7 +197,7 @@ class Solver:
     # ------------------------------------------------------------------------------------------------- run loop
     def _persistent_arrays(self, state: State) -> list[wp.array]:
         p, c, w = self.pairs, self.contacts, self.walls
-        arrs = [state.x, state.q, state.v, state.w, state.f, state.t, state.dissipated]
+        arrs = [state.x, state.x_res, state.q, state.v, state.w, state.f, state.t, state.dissipated]
         arrs += [c.warm_a, c.warm_b, c.warm_flag, c.hist_xi, c.hist_es]
         arrs += [w.point, w.velocity, w.active, w.hist_xi, w.hist_es]
         arrs += p.persistent_arrays()

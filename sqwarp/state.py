@@ -20,6 +20,8 @@ class State:
         self.device = wp.get_device(device)
         self.x = wp.zeros(n, dtype=wp.vec3, device=device)
         """Centre-of-mass position [m], shape (N,), vec3."""
+        self.x_res = wp.zeros(n, dtype=wp.vec3, device=device)
+        """Rounding residual of the compensated position update [m], shape (N,), vec3 (see integrate.py)."""
         self.q = wp.array(np.tile(np.array([0.0, 0.0, 0.0, 1.0], np.float32), (n, 1)), dtype=wp.quat, device=device)
         """Orientation, body-to-world unit quaternion (x, y, z, w), shape (N,), quat."""
         self.v = wp.zeros(n, dtype=wp.vec3, device=device)
@@ -39,7 +41,7 @@ class State:
 
     def assign(self, other: State) -> None:
         """Copy every array of ``other`` into this state (same N and device)."""
-        for name in ("x", "q", "v", "w", "f", "t", "dissipated"):
+        for name in ("x", "x_res", "q", "v", "w", "f", "t", "dissipated"):
             wp.copy(getattr(self, name), getattr(other, name))
         self.time = other.time
 
@@ -58,7 +60,10 @@ class State:
     ) -> None:
         """Set positions (N, 3), quaternions (N, 4) xyzw, velocities (N, 3), angular velocities (N, 3) from host
         arrays (float64 accepted, stored as float32). Missing arrays are left as they are."""
-        self.x.assign(np.asarray(x, np.float32).reshape(-1, 3))
+        x64 = np.asarray(x, np.float64).reshape(-1, 3)
+        x32 = x64.astype(np.float32)
+        self.x.assign(x32)
+        self.x_res.assign((x64 - x32.astype(np.float64)).astype(np.float32))
         if q is not None:
             qq = np.asarray(q, np.float64).reshape(-1, 4)
             qq = qq / np.linalg.norm(qq, axis=1, keepdims=True)
