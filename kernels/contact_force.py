@@ -22,6 +22,11 @@ Energy bookkeeping: each call returns the energy dissipated during the step, the
 spring, ``-F_t . v_t dt - (E_s,new - E_s,old)`` with ``E_s = k_t |xi|^2 / 2``. It also returns the elastic energy
 stored in the contact, ``2/5 F_e delta + E_s``.
 
+Rolling resistance (optional, ``material.rolling_friction``, off by default as in the reference study): a
+constant directional torque ``mu_r R* F_n`` against the relative rotation (``rolling_torque``). Without it an
+isolated sphere on a frictional floor rolls for ever, which is why the run-to-rest criterion looks at the
+deposit only.
+
 Contact radius: each body's curvature radius ``1/|K_mean|`` at its own contact point is clamped to
 ``[r_min, r_max] x r_v`` (r_v its volume-equivalent radius; MFiX's [0.3, 10] by default), and
 ``R* = R_A R_B / (R_A + R_B)``.
@@ -51,12 +56,27 @@ class ContactLaw:
     """Upper clamp of a curvature radius, in units of the volume-equivalent radius [-]."""
     clamp_tension: int
     """1: the normal force is clamped at zero."""
+    rolling: float
+    """Rolling-resistance coefficient mu_r [-] (0: off)."""
 
 
 @wp.func
 def clamp_radius(r: float, r_eq: float, law: ContactLaw) -> float:
     """Curvature radius [m] clamped to [r_min, r_max] times the volume-equivalent radius."""
     return wp.clamp(r, law.r_min * r_eq, law.r_max * r_eq)
+
+
+@wp.func
+def rolling_torque(w_rel: wp.vec3, fn: float, r_star: float, inertia_scale: float, dt: float, law: ContactLaw):
+    """Constant directional rolling resistance (EPSD "type A"): a torque of magnitude ``mu_r R* F_n`` opposing the
+    relative angular velocity ``w_rel`` [rad/s] of the body it acts on, limited so that in one step it can at most
+    stop the relative rotation (``inertia_scale`` [kg m^2] / dt x |w_rel|), which keeps it from chattering at rest.
+    Returns (torque [N m], dissipated energy over the step [J])."""
+    wn = wp.length(w_rel)
+    if law.rolling <= 0.0 or wn <= 0.0 or fn <= 0.0:
+        return wp.vec3(0.0), 0.0
+    m = wp.min(law.rolling * r_star * fn, inertia_scale * wn / dt)
+    return -w_rel * (m / wn), m * wn * dt
 
 
 @wp.func
@@ -184,9 +204,12 @@ def pair_forces(
     fb = n * fn + ft  # force on B
     wp.atomic_add(f, j, fb)
     wp.atomic_sub(f, i, fb)
-    wp.atomic_add(torque, j, wp.cross(rb, fb))
-    wp.atomic_sub(torque, i, wp.cross(ra, fb))
-    half = wp.float64(0.5) * wp.float64(diss)
+    # rolling resistance on the relative rotation (reduced moment of inertia ~ m* r_v^2 sets the step limit)
+    ri = equivalent_radius[i]
+    mr, dr = rolling_torque(w[j] - w[i], fn, r_star, 0.4 * m_star * ri * ri, dt, law)
+    wp.atomic_add(torque, j, wp.cross(rb, fb) + mr)
+    wp.atomic_sub(torque, i, wp.cross(ra, fb) + mr)
+    half = wp.float64(0.5) * wp.float64(diss + dr)
     wp.atomic_add(dissipated, i, half)
     wp.atomic_add(dissipated, j, half)
 
@@ -199,6 +222,7 @@ def make_contact_law(
     r_min: float,
     r_max: float,
     clamp_tension: bool,
+    rolling: float = 0.0,
 ) -> ContactLaw:
     """Fill a :class:`ContactLaw` struct (host)."""
     law = ContactLaw()
@@ -209,6 +233,7 @@ def make_contact_law(
     law.r_min = float(r_min)
     law.r_max = float(r_max)
     law.clamp_tension = 1 if clamp_tension else 0
+    law.rolling = float(rolling)
     return law
 
 

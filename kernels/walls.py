@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
-from sqwarp.kernels.contact_force import ContactLaw, clamp_radius, hertz_mindlin
+from sqwarp.kernels.contact_force import ContactLaw, clamp_radius, hertz_mindlin, rolling_torque
 from sqwarp.kernels.superquadric import mean_curvature, shape_funcs
 
 _KERNELS: dict = {}
@@ -129,9 +129,11 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
                     hist_xi[h] = hx
                     hist_es[h] = es
                     fc = n_in * fn + ft
+                    req = equivalent_radius[i]
+                    mr, dr = rolling_torque(w[i], fn, r_star, 0.4 * mass[i] * req * req, dt, law)
                     fsum = fsum + fc
-                    tsum = tsum + wp.cross(r, fc)
-                    dsum = dsum + diss
+                    tsum = tsum + wp.cross(r, fc) + mr
+                    dsum = dsum + diss + dr
                     wall_normal_force[h] = fn
                     wall_elastic[h] = el
             if touching == 0:

@@ -137,6 +137,7 @@ class Solver:
             mat.curvature_radius_min,
             mat.curvature_radius_max,
             mat.clamp_tension,
+            mat.rolling_friction,
         )
         self.law_pw: ContactLaw = make_contact_law(
             eff["E_star_wall"],
@@ -146,6 +147,7 @@ class Solver:
             mat.curvature_radius_min,
             mat.curvature_radius_max,
             mat.clamp_tension,
+            mat.rolling_friction,
         )
         self._graph = None
 
