@@ -155,3 +155,13 @@ def test_resolved_config_round_trip():
     c = load_config(demo_config_text())
     c2 = load_config(c.to_toml())
     assert c2.sections == c.sections
+
+
+def test_docs_list_every_key():
+    """docs/config.md documents every key of the schema (the table is generated from SCHEMA)."""
+    from sqwarp.config import SCHEMA
+
+    text = (CONFIG_DIR.parent / "docs" / "config.md").read_text()
+    for sec, keys in SCHEMA.items():
+        for k in keys:
+            assert f"`{sec}.{k}`" in text, f"{sec}.{k}"

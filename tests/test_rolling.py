@@ -19,9 +19,7 @@ def _roll(device, mu_r: float, t_end: float):
         friction=0.5, wall_friction=0.5, rolling_friction=mu_r,
     )  # fmt: skip
     s = Superquadric(R, R, R, 2.0, 2.0)
-    model = Model.from_shapes(
-        [s], material=mat, device=device, walls=[PlaneWall(point=(0, 0, 0), normal=(0, 0, 1))]
-    )
+    model = Model.from_shapes([s], material=mat, device=device, walls=[PlaneWall(point=(0, 0, 0), normal=(0, 0, 1))])
     st = State(1, device)
     # resting on the floor at its static overlap, rolling without slip at 0.5 m/s along +x
     m = s.mass(2500.0)
