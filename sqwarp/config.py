@@ -209,6 +209,7 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
     "solver": {
         "skin_factor": (_range(0.01, 2.0), 0.2, "pair-list skin / largest bounding radius"),
         "check_interval": (_int(1), 100, "steps per block between host checks (and per CUDA graph)"),
+        "deterministic": (_bool, False, "bitwise repeatable GPU runs (Warp's deterministic atomics; slower)"),
     },
 }
 PARTICLE_KEYS = {"position", "quaternion", "velocity", "angular_velocity", "shape"}

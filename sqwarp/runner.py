@@ -131,6 +131,7 @@ def _build_collapse(cfg: Config, device: str, x, q, v, w, capacity: int | None =
         cfg.sections["time"]["dt"],
         skin=sol["skin_factor"] * model.max_bounding_radius,
         check_interval=sol["check_interval"],
+        deterministic=sol["deterministic"],
         capacity=capacity,
     )
     return model, state, solver

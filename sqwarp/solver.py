@@ -84,6 +84,10 @@ class Solver:
         settings: narrow-phase iteration settings.
         check_interval: steps per block between host checks (and per captured CUDA graph).
         use_graph: capture blocks as CUDA graphs (CUDA devices only; default True there).
+        deterministic: make GPU runs bitwise repeatable: the floating-point atomic accumulations of the pair
+            forces (and of the energy sums) use Warp's deterministic mode (scatter, sort, reduce) instead of
+            order-dependent atomics. CPU runs are deterministic either way. Process-wide: it sets the options
+            of the two kernel modules.
     """
 
     def __init__(
@@ -96,6 +100,7 @@ class Solver:
         settings: NarrowphaseSettings | None = None,
         check_interval: int = 50,
         use_graph: bool | None = None,
+        deterministic: bool = False,
     ) -> None:
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive finite time step [s], got {dt}")
@@ -113,6 +118,13 @@ class Solver:
         self.check_interval = int(check_interval)
         is_cuda = wp.get_device(self.device).is_cuda
         self.use_graph = is_cuda if use_graph is None else (bool(use_graph) and is_cuda)
+        if deterministic:
+            import sqwarp.kernels.contact_force as cf
+            import sqwarp.kernels.integrate as ig
+
+            for mod in (cf, ig):
+                wp.set_module_options({"deterministic": wp.DeterministicMode.RUN_TO_RUN}, module=mod)
+        self.deterministic = bool(deterministic)
         self._narrow = make_narrowphase_kernel(model.exponent_class, self.settings)
         self._wall_kernel = make_wall_kernel(model.exponent_class)
         self._bad = wp.zeros(1, dtype=wp.int32, device=self.device)

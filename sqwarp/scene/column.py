@@ -152,6 +152,7 @@ def _build(cfg: Config, shapes, x, q, v, w, device, *, material: Material, lock:
         cfg.sections["time"]["dt"],
         skin=sol["skin_factor"] * model.max_bounding_radius,
         check_interval=sol["check_interval"],
+        deterministic=sol["deterministic"],
     )
     return model, state, solver
 

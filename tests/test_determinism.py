@@ -1,0 +1,67 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Determinism and device agreement on a short dense run (a falling, colliding bed of B = 5 superballs)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from sqwarp.model import Material, Model
+from sqwarp.scene.packing import box_walls, lattice_pack
+from sqwarp.shapes import Superquadric
+from sqwarp.solver import Solver
+from sqwarp.state import State
+
+N_STEPS = 600
+
+
+def _bed(device: str, *, perturb: float = 0.0, deterministic: bool = False):
+    s = Superquadric.from_aspect(1.0, 5.0, 0.01)
+    lo, hi = (0.0, 0.0, 0.0), (0.06, 0.06, 0.08)
+    x, q = lattice_pack(s, lo, hi, count=100, rng=1, orientation="random", spacing_factor=1.02, jitter=0.5)
+    x = x * (1.0 + perturb)
+    mat = Material(density=2500.0, youngs_modulus=5.0e6, poisson_ratio=0.3, restitution=0.3, wall_restitution=0.3)
+    model = Model.from_shapes([s] * len(x), material=mat, device=device, walls=box_walls(lo, hi))
+    st = State(len(x), device)
+    st.set_from_numpy(x, q, v=np.tile([0.0, 0.0, -0.5], (len(x), 1)))
+    solver = Solver(model, 2.0e-5, check_interval=100, deterministic=deterministic)
+    solver.simulate(st, N_STEPS)
+    return st.x.numpy().astype(np.float64), st.q.numpy(), solver
+
+
+def test_cpu_runs_are_bitwise_repeatable():
+    """Two CPU runs of the same dense run give bit-identical states (Warp's CPU backend is serial, so the
+    atomic accumulations happen in the same order)."""
+    a = _bed("cpu")
+    b = _bed("cpu")
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert a[2].diagnostics.narrow_failures == 0
+
+
+def test_cuda_deterministic_mode_repeatable(device):
+    """With ``deterministic=True`` two CUDA runs are bit-identical (sorted reductions replace the order-dependent
+    float atomics of the pair forces)."""
+    if not device.startswith("cuda"):
+        pytest.skip("needs --device cuda")
+    a = _bed(device, deterministic=True)
+    b = _bed(device, deterministic=True)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+def test_cpu_and_cuda_agree(device):
+    """CPU and CUDA differ only by float32 round-off (different summation order of the atomics, different
+    compilers' contraction of multiply-adds), which the dense, collisional dynamics then amplifies. The bound is
+    calibrated on the dynamics themselves: a CPU run whose initial positions are perturbed by a relative 1e-7 (one
+    float32 ulp) diverges from the unperturbed one by D; the CUDA run must stay within 10 D (plus 10 ulp of the
+    box size) of the CPU run. A real device-dependent bug (a wrong sign, a missed contact) gives differences of
+    the order of the motion itself, orders of magnitude above this."""
+    if not device.startswith("cuda"):
+        pytest.skip("needs --device cuda")
+    ref, _, _ = _bed("cpu")
+    pert, _, _ = _bed("cpu", perturb=1.0e-7)
+    dev, _, _ = _bed(device)
+    D = np.abs(pert - ref).max()
+    diff = np.abs(dev - ref).max()
+    assert diff <= 10.0 * D + 10.0 * 0.06 * np.finfo(np.float32).eps, (diff, D)
+    assert wp.get_device(device).is_cuda
