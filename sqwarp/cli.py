@@ -49,6 +49,12 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``sqwarp`` console script."""
     args = _parser().parse_args(argv)
+    import os
+
+    import warp as wp
+
+    # Warp's start-up banner and module-load lines are noise on the command line (SQWARP_WARP_VERBOSE=1 keeps them)
+    wp.config.quiet = not os.environ.get("SQWARP_WARP_VERBOSE")
     from sqwarp.config import ConfigError
     from sqwarp.runner import RunDirError
 
