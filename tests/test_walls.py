@@ -111,4 +111,4 @@ def test_wall_moves_at_prescribed_velocity(device):
     solver.set_wall_velocity(0, (0.0, 0.0, 0.25))
     solver.simulate(st, 1000)
     z = solver.walls.point.numpy()[0, 2]
-    assert z == pytest.approx(0.25 * 0.1, rel=1000 * np.finfo(np.float32).eps)
+    assert z == pytest.approx(0.25 * 0.1, rel=1000 * float(np.finfo(np.float32).eps))
