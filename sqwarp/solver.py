@@ -80,7 +80,7 @@ class Solver:
         model: the particles, material and walls.
         dt: time step [s].
         skin: pair-list skin [m]; default 0.2 x the largest bounding radius.
-        capacity: initial pair-list capacity; default 8 per particle (grows on demand).
+        capacity: pair-list capacity; default: 1.5 x the pairs of the first build (grows on demand).
         settings: narrow-phase iteration settings.
         check_interval: steps per block between host checks (and per captured CUDA graph).
         use_graph: capture blocks as CUDA graphs (CUDA devices only; default True there).
@@ -110,6 +110,7 @@ class Solver:
         n = model.particle_count
         self.r_max = model.max_bounding_radius
         self.skin = float(skin) if skin is not None else 0.2 * self.r_max
+        self._auto_capacity = capacity is None
         cap = int(capacity) if capacity is not None else max(64, 8 * n)
         self.pairs = PairList(n, cap, self.skin, self.device)
         self.contacts = ContactData(cap, self.device)
@@ -263,6 +264,17 @@ class Solver:
             if self.pairs.overflowed():
                 self._grow()
                 self.rebuild_pairs(state)
+            elif self._auto_capacity:
+                # size the list to the first build (no history exists yet): 1.5 x the pairs found, so a pack
+                # that compacts grows it a few times (block rerun) rather than holding 8 slots per particle
+                count = int(self.pairs.pair_count.numpy()[0])
+                cap = max(64, int(1.5 * count) + 16)
+                if cap < self.pairs.capacity:
+                    n = self.model.particle_count
+                    self.pairs = PairList(n, cap, self.skin, self.device)
+                    self.contacts = ContactData(cap, self.device)
+                    self._graph = None
+                    self.rebuild_pairs(state)
 
     def _grow(self) -> None:
         count = int(self.pairs.pair_count.numpy()[0])
