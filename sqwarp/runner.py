@@ -97,44 +97,10 @@ def _schedule(cfg: Config) -> dict[str, int]:
 
 
 def _build_collapse(cfg: Config, device: str, x, q, v, w, capacity: int | None = None):
-    from sqwarp.model import Model, PlaneWall
-    from sqwarp.scene.column import material_from_config, scene_walls
-    from sqwarp.solver import Solver
-    from sqwarp.state import State
+    from sqwarp.scene.column import build_system, material_from_config
 
-    if cfg.particles:
-        shapes = particle_shapes(cfg)
-        Lx, Ly, Lz = cfg.sections["domain"]["size"]
-        walls = [
-            PlaneWall(point=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), name="floor"),
-            PlaneWall(point=(0.0, 0.0, 0.0), normal=(1.0, 0.0, 0.0), name="x_lo"),
-            PlaneWall(point=(Lx, 0.0, 0.0), normal=(-1.0, 0.0, 0.0), name="x_hi"),
-            PlaneWall(point=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), name="y_lo"),
-            PlaneWall(point=(0.0, Ly, 0.0), normal=(0.0, -1.0, 0.0), name="y_hi"),
-            PlaneWall(point=(0.0, 0.0, Lz), normal=(0.0, 0.0, -1.0), name="top"),
-        ]
-    else:
-        shapes = [column_shape(cfg)] * len(x)
-        walls = scene_walls(cfg)
-    model = Model.from_shapes(
-        shapes,
-        material=material_from_config(cfg),
-        device=device,
-        gravity=cfg.sections["domain"]["gravity"],
-        walls=walls,
-    )
-    state = State(len(shapes), device)
-    state.set_from_numpy(x, q, v, w)
-    sol = cfg.sections["solver"]
-    solver = Solver(
-        model,
-        cfg.sections["time"]["dt"],
-        skin=sol["skin_factor"] * model.max_bounding_radius,
-        check_interval=sol["check_interval"],
-        deterministic=sol["deterministic"],
-        capacity=capacity,
-    )
-    return model, state, solver
+    shapes = particle_shapes(cfg) if cfg.particles else [column_shape(cfg)] * len(x)
+    return build_system(cfg, shapes, x, q, v, w, device, material=material_from_config(cfg), capacity=capacity)
 
 
 def _sample(solver, state, model, semi_min: np.ndarray, diag0: tuple[int, int]) -> tuple[dict, np.ndarray, dict]:

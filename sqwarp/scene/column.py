@@ -67,8 +67,16 @@ def tube_walls(cfg: Config) -> list[PlaneWall]:
 
 
 def scene_walls(cfg: Config) -> list[PlaneWall]:
-    """The walls of a column or tube run (the gate or tube is wall ``GATE``)."""
-    return tube_walls(cfg) if cfg.sections["run"]["kind"] == "tube" else column_walls(cfg)
+    """The walls of a run: column (the gate is wall ``GATE``), tube (the tube is wall ``GATE``), or, for explicit
+    particles, the closed box of ``domain.size``."""
+    kind = cfg.sections["run"]["kind"]
+    if kind == "tube":
+        return tube_walls(cfg)
+    if kind == "particles":
+        from sqwarp.scene.packing import box_walls
+
+        return box_walls((0.0, 0.0, 0.0), cfg.sections["domain"]["size"], top=True)
+    return column_walls(cfg)
 
 
 def column_walls(cfg: Config) -> list[PlaneWall]:
@@ -108,6 +116,7 @@ def _settle(
     t_start = time.perf_counter()
     ratio = math.inf
     converged = False
+    f0 = solver.diagnostics.narrow_failures
     while True:
         solver.simulate(state, chunk)
         e = energies(solver.model, state)
@@ -128,11 +137,14 @@ def _settle(
         "ke_ratio": ratio,
         "converged": converged,
         "wall_time_s": time.perf_counter() - t_start,
-        "narrow_failures": solver.diagnostics.narrow_failures,
+        "narrow_failures": solver.diagnostics.narrow_failures - f0,
     }
 
 
-def _build(cfg: Config, shapes, x, q, v, w, device, *, material: Material, lock: bool):
+def build_system(
+    cfg: Config, shapes, x, q, v, w, device: str, *, material: Material, lock: bool = False, capacity: int | None = None
+):
+    """Model (the run's walls), state and solver for the given particles (host arrays, float64 accepted)."""
     from sqwarp.solver import Solver
     from sqwarp.state import State
 
@@ -153,6 +165,7 @@ def _build(cfg: Config, shapes, x, q, v, w, device, *, material: Material, lock:
         skin=sol["skin_factor"] * model.max_bounding_radius,
         check_interval=sol["check_interval"],
         deterministic=sol["deterministic"],
+        capacity=capacity,
     )
     return model, state, solver
 
@@ -207,7 +220,7 @@ def deposit(cfg: Config, device: str, progress: Callable | None = None) -> Prepa
     frictionless = replace(run_mat, friction=0.0, wall_friction=0.0)
     chunk = max(1, int(round(0.01 / cfg.sections["time"]["dt"])))
     stages = []
-    model, state, solver = _build(cfg, [shape] * n0, x, q, zeros, zeros, device, material=frictionless, lock=True)
+    model, state, solver = build_system(cfg, [shape] * n0, x, q, zeros, zeros, device, material=frictionless, lock=True)
     stages.append(_settle(solver, state, cfg, "settle (locked, frictionless)", progress, chunk))
     # trim to the target height: delete particles whose top is above it
     x = state.x.numpy().astype(np.float64)
@@ -220,7 +233,7 @@ def deposit(cfg: Config, device: str, progress: Callable | None = None) -> Prepa
     n = len(x)
     if n == 0:
         raise RuntimeError("no particle left below the target height after the first settling stage")
-    model, state, solver = _build(
+    model, state, solver = build_system(
         cfg, [shape] * n, x, q, np.zeros_like(x), np.zeros_like(x), device, material=frictionless, lock=True
     )
     stages.append(_settle(solver, state, cfg, "settle after trim (locked, frictionless)", progress, chunk))
