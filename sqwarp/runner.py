@@ -346,9 +346,28 @@ def run(
         if vtk is not None:
             vtk.truncate_after(state.time)
 
+    from sqwarp import metrics as M
+
+    Lx, _, Lz = cfg.sections["domain"]["size"]
+    cell = 2.0 * float(semi_min.min()) * 2.0  # about two particle sizes per velocity-field cell
+
     def write_frame():
         xs, qs, vs, ws = (a.numpy() for a in (state.x, state.q, state.v, state.w))
+        k = writer.frame_count
         writer.append_frame(state.time, xs, qs, vs, ws)
+        # long-axis angle histogram of this frame (xz plane, 10-degree bins over [0, 180))
+        counts, edges = M.orientation_histogram(M.long_axis_angles(qs.astype(np.float64), semi.astype(np.float64)))
+        writer.write_group_arrays(
+            "orientation", {f"frame_{k:06d}": counts, "edges_deg": edges}, {f"time_{k:06d}": state.time}
+        )
+        if step in sched["render"] or k == 0:
+            # side-view velocity field (mean speed per x-z cell) at the requested times
+            nx = max(4, int(Lx / cell))
+            nz = max(4, int(Lz / cell))
+            spd, xe, ze = M.velocity_field(
+                xs.astype(np.float64), vs.astype(np.float64), bins=(nx, nz), extent=(0.0, Lx, 0.0, Lz)
+            )
+            writer.write_group_arrays("velocity_field", {f"t_{state.time:.4f}": spd, "x_edges": xe, "z_edges": ze})
         if vtk is not None:
             vtk.write(
                 state.time,

@@ -88,6 +88,10 @@ def test_run_directory_complete(tiny_run):
         n = f["particles/mass"].shape[0]
         T = f["frames/time"].shape[0]
         assert f["frames/position"].shape == (T, n, 3) and f["frames/quaternion"].shape == (T, n, 4)
+        # long-axis histograms at every frame (18 bins over 0-180 deg, counting every particle with an angle)
+        assert f["orientation/frame_000000"].shape == (18,) and f["orientation/edges_deg"][-1] == 180.0
+        assert int(f["orientation/frame_000000"][...].sum()) == n
+        assert any(k.startswith("t_0.1") for k in f["velocity_field"])  # the requested render time
         m = f["metrics"].attrs
         for k in REQUIRED_METRICS:
             assert k in m, k
