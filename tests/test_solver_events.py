@@ -1,0 +1,89 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Run-time events handled by the solver (interfaces.md, "Bad input"): pair-list overflow is rolled back, grown
+and rerun without losing a contact; a non-finite state stops the run with the last good state restored;
+narrow-phase failures are counted."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sqwarp.model import Material, Model
+from sqwarp.scene.packing import box_walls, lattice_pack
+from sqwarp.shapes import Superquadric
+from sqwarp.solver import SimulationError, Solver
+from sqwarp.state import State
+
+
+def _pack(device: str, spacing: float = 1.02):
+    s = Superquadric.from_aspect(1.0, 3.0, 0.01)
+    lo, hi = (0.0, 0.0, 0.0), (0.05 * spacing, 0.05 * spacing, 0.08 * spacing)
+    x, q = lattice_pack(s, lo, hi, count=80, rng=2, orientation="random", spacing_factor=spacing, jitter=0.5)
+    mat = Material(density=2500.0, youngs_modulus=5.0e6, poisson_ratio=0.3, restitution=0.3, wall_restitution=0.3)
+    model = Model.from_shapes([s] * len(x), material=mat, device=device, walls=box_walls(lo, hi))
+    st = State(len(x), device)
+    st.set_from_numpy(x, q, v=np.tile([0.0, 0.0, -0.5], (len(x), 1)))
+    return model, st
+
+
+def test_overflow_rollback_reproduces_large_capacity_run(device):
+    """A sparse lattice (no pair at the start) falls and compacts, so a pair list of capacity 4 overflows in the
+    middle of a block; the solver rolls the block back, grows the list and reruns it, so the result equals a run
+    that never overflowed. Reference: the same run with a capacity large enough from the start; equal bit for bit
+    on the CPU (same operations in the same order once every pair is present), and to float32 round-off growth
+    elsewhere."""
+    model, st = _pack(device, spacing=1.6)
+    # long blocks, so that the list outgrows its 25 % headroom within a block while the pack compacts
+    small = Solver(model, 2.0e-5, capacity=4, check_interval=1000)
+    small.simulate(st, 3000)
+    model2, st2 = _pack(device, spacing=1.6)
+    big = Solver(model2, 2.0e-5, capacity=4000, check_interval=1000)
+    big.simulate(st2, 3000)
+    assert small.diagnostics.rollbacks >= 1 and small.diagnostics.pair_list_grows >= 1
+    assert big.diagnostics.rollbacks == 0
+    a, b = st.x.numpy(), st2.x.numpy()
+    if device == "cpu":
+        assert np.array_equal(a, b)
+    else:
+        assert np.abs(a - b).max() < 1e-5
+
+
+def test_nan_state_stops_and_restores(device):
+    """A non-finite particle state (here a NaN velocity injected between blocks) stops the run with
+    SimulationError naming the step range, and the state is restored to the start of the failing block
+    (finite, equal to what it was before the call)."""
+    model, st = _pack(device)
+    solver = Solver(model, 2.0e-5, check_interval=20)
+    solver.simulate(st, 40)
+    v = st.v.numpy()
+    v[3] = np.nan
+    st.v.assign(v)
+    x_before = st.x.numpy().copy()
+    with pytest.raises(SimulationError, match="non-finite"):
+        solver.simulate(st, 40)
+    assert np.array_equal(st.x.numpy(), x_before)
+    assert np.isnan(st.v.numpy()[3]).all()  # restored to the (already bad) block start, nothing hidden
+
+
+def test_bad_time_step_rejected():
+    """The solver refuses a non-positive or non-finite time step with a clear message."""
+    model, _ = _pack("cpu")
+    for dt in (0.0, -1e-5, float("nan")):
+        with pytest.raises(ValueError, match="dt must be a positive finite"):
+            Solver(model, dt)
+
+
+def test_narrow_failures_are_counted(device):
+    """Narrow-phase failures are counted per step in Diagnostics and in the contacts' counters (never NaN). With
+    the solver's iteration limits cut to zero every new contact must go through the fallback, and with the
+    fallback also limited to one stage and zero iterations most contacts fail: all of them are counted and the
+    state stays finite."""
+    from sqwarp.kernels.narrowphase import NarrowphaseSettings
+
+    model, st = _pack(device)
+    settings = NarrowphaseSettings(max_iter=0, stages=1, stage_iter=0)
+    solver = Solver(model, 2.0e-5, check_interval=50, settings=settings)
+    solver.simulate(st, 300)
+    assert solver.diagnostics.narrow_failures > 0
+    assert solver.diagnostics.narrow_fallbacks >= solver.diagnostics.narrow_failures
+    assert np.isfinite(st.x.numpy()).all()
