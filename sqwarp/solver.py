@@ -21,7 +21,7 @@ failures are counted (``diagnostics``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
@@ -54,7 +54,6 @@ class Diagnostics:
     """Contacts whose narrow phase did not converge after the fallback (summed over steps)."""
     narrow_fallbacks: int = 0
     """Pair solves that needed the homotopy fallback (summed over steps)."""
-    history: list = field(default_factory=list)
 
 
 @wp.kernel(enable_backward=False)
