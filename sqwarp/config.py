@@ -170,6 +170,7 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
             "particles generated / particles of the target column at phi 0.62",
         ),
         "spacing_factor": (_range(1.0, 2.0), 1.03, "lattice spacing / bounding diameter"),
+        "prepared": (_str(), "", "path of a prepared.h5 to start the collapse from (skips deposition)"),
     },
     "tube": {
         "diameter": (POS, 0.114, 'inner diameter of the tube [m] (run.kind = "tube"), centred in the domain'),
@@ -367,6 +368,9 @@ def validate(raw: Mapping[str, Any], *, source_text: str | None = None) -> Confi
         _check_particles_geometry(cfg)
     if kind == "column":
         _check_column_fits(cfg)
+        prepared = cfg.sections["column"]["prepared"]
+        if prepared and not Path(prepared).is_file():
+            raise ConfigError("column.prepared", f"no such file: {prepared}")
     if kind == "tube" and 2.0 * column_shape(cfg).bounding_radius > cfg.sections["tube"]["diameter"]:
         raise ConfigError("tube.diameter", "narrower than one particle")
     return cfg

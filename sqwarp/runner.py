@@ -239,7 +239,7 @@ def run(
     from sqwarp.io.h5 import ResultWriter, read_checkpoint, write_checkpoint, write_prepared
     from sqwarp.io.vtk import VtkSeries
     from sqwarp.progress import Progress
-    from sqwarp.scene.column import GATE, deposit
+    from sqwarp.scene.column import GATE, Prepared, deposit
 
     device = device or default_device()
     wp.config.quiet = True
@@ -288,7 +288,19 @@ def run(
             def dep_progress(stage, t, t_max, ratio):
                 bar.update("deposition", t, t_max, int(t / dt), f"{stage}: KE/PE = {ratio:.1e}")
 
-            prep = deposit(cfg, device, progress=dep_progress)
+            src = cfg.sections["column"]["prepared"] if cfg.sections["run"]["kind"] == "column" else ""
+            if src:
+                # rerun the collapse from a saved prepared column (its shapes must be this config's)
+                from sqwarp.io.h5 import read_prepared
+
+                pc = read_prepared(src)
+                sh = column_shape(cfg)
+                if not np.allclose(pc.semi_axes, [sh.a, sh.b, sh.c]) or not np.allclose(pc.exponents, [sh.m, sh.n]):
+                    raise ConfigError("column.prepared", f"{src} holds particles of another shape than [shape]")
+                report = json.loads(pc.meta.get("report", "{}")) | {"prepared_from": str(src)}
+                prep = Prepared(x=pc.x, q=pc.q, v=pc.v, w=pc.w, report=report)
+            else:
+                prep = deposit(cfg, device, progress=dep_progress)
             bar.done()
             x, q, v, w = prep.x, prep.q, prep.v, prep.w
             prep_report = prep.report

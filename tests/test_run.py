@@ -197,3 +197,20 @@ def test_version_and_help(capsys):
         with pytest.raises(SystemExit) as e:
             main([verb, "--help"])
         assert e.value.code == 0
+
+
+def test_rerun_from_prepared_column(tiny_run, tmp_path):
+    """column.prepared starts the collapse from a saved prepared.h5 (no deposition) and reproduces the original
+    run's collapse exactly on the CPU (same initial state, deterministic CPU run); a missing file is a config
+    error naming the key."""
+    import copy
+
+    cfg = copy.deepcopy(TINY)
+    cfg["column"]["prepared"] = str(tiny_run.out / "prepared.h5")
+    res = run(cfg, out=tmp_path / "rerun", device="cpu", progress=False)
+    assert res.summary["preparation"]["prepared_from"].endswith("prepared.h5")
+    with h5py.File(tiny_run.out / "result.h5", "r") as a, h5py.File(res.out / "result.h5", "r") as b:
+        assert np.array_equal(a["frames/position"][-1], b["frames/position"][-1])
+    cfg["column"]["prepared"] = str(tmp_path / "missing.h5")
+    with pytest.raises(Exception, match="column.prepared"):
+        load_config(cfg)
