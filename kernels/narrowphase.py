@@ -13,6 +13,9 @@ For a pair (A, B):
   indeterminacy of face-face contacts of blocky particles).
 * curvature radii ``1/|K|`` of each surface at its own point (the contact law clamps and combines them).
 
+A solve that has not converged after the fallback is flagged and counted as a failure only if its result is a
+contact (its forces are applied); for a separated pair it is simply continued from its warm start next step.
+
 Each constrained minimisation is solved by Newton's method on the surface of A itself: the surface is a level set
 of a degree-one homogeneous gauge, so ``y -> y / N_A(y)`` (A's body frame) is an exact retraction onto it. A step
 solves the 2x2 tangent-plane system of the Lagrangian Hessian ``P (Hess f + lambda H_A) P`` with
@@ -108,6 +111,7 @@ def _make_solver(fa, fb):
         conv = int(0)
         it = int(0)
         done = int(0)
+        flat = int(0)
         while done == 0:
             NA, gA, HA = fa.gauge_hess(y, abcA, mnA)
             NB, gB, HB = fb.gauge_hess(M * y + t, abcB, mnB)
@@ -167,13 +171,26 @@ def _make_solver(fa, fb):
                         alpha = alpha * 0.5
                     k = k + 1
                 if accepted == 1 and _finite3(yt) == 1:
+                    # stagnation at float32 resolution on a flat objective (face-face contacts of blocky bodies):
+                    # two accepted steps in a row that change f by less than 1e-6 |f| with the gradients within
+                    # 0.6 degrees of alignment are as converged as float32 allows
+                    if fy - ft <= 1.0e-6 * wp.abs(fy) and rn <= 1.0e-2 * gfn:
+                        flat = flat + 1
+                    else:
+                        flat = 0
                     y = yt
                     fy = ft
                     it = it + 1
-                else:
-                    # no decrease possible at float32 resolution: accept a nearly stationary point
-                    if rn <= tol_stall * gfn and wp.dot(gf, gA) < 0.0:
+                    if flat >= 2 and wp.dot(gf, gA) < 0.0:
                         conv = 1
+                        done = 1
+                else:
+                    # no decrease found: accept a nearly stationary point, or one where the quadratic model's
+                    # whole predicted decrease (-slope/2 for the Newton step) is below the float32 resolution of
+                    # f (about 8 eps |f|): no better point is distinguishable (flat faces of blocky bodies)
+                    if wp.dot(gf, gA) < 0.0:
+                        if rn <= tol_stall * gfn or 0.5 * wp.abs(slope) <= 1.0e-6 * wp.abs(fy):
+                            conv = 1
                     done = 1
         return y, conv, it, fy
 
@@ -340,7 +357,10 @@ def make_narrowphase_kernel(exponents: tuple[float, float] | None, settings: Nar
         if fba + fbb > 0:
             fl = FLAG_FALLBACK
             wp.atomic_add(stats, STAT_FALLBACKS, 1)
-        if conv == 0:
+        touching = fa_ < 1.0 and delta > 0.0
+        if conv == 0 and touching:
+            # a failure matters only where the result is used as a contact; an unconverged solve of a separated
+            # pair is continued from its warm start next step
             fl = fl | FLAG_FAILED
             wp.atomic_add(stats, STAT_FAILURES, 1)
         flags[p] = fl
@@ -351,7 +371,7 @@ def make_narrowphase_kernel(exponents: tuple[float, float] | None, settings: Nar
         ka = wp.abs(mean_curvature(gA, HA))
         kb = wp.abs(mean_curvature(gB, HB))
         radii[p] = wp.vec2(1.0 / wp.max(ka, 1.0e-30), 1.0 / wp.max(kb, 1.0e-30))
-        if fa_ < 1.0 and delta > 0.0:
+        if touching:
             status[p] = STATUS_CONTACT
             overlap[p] = delta
         else:

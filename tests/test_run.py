@@ -214,3 +214,33 @@ def test_rerun_from_prepared_column(tiny_run, tmp_path):
     cfg["column"]["prepared"] = str(tmp_path / "missing.h5")
     with pytest.raises(Exception, match="column.prepared"):
         load_config(cfg)
+
+
+def test_tiny_tube_collapse(tmp_path):
+    """The Man et al. workflow in miniature: cubes (B = 8) deposited inside a cylinder, the cylinder lifted, the
+    column spreading on the floor. The run directory is complete and the deposit reaches beyond the tube radius
+    (R_f > R_0) with no narrow-phase failure."""
+    cfg = {
+        "run": {"name": "tube", "kind": "tube", "seed": 1},
+        "shape": {"aspect_ratio": 1.0, "blockiness": 8.0, "d_eq": 0.012},
+        "material": {
+            "density": 681.0,
+            "youngs_modulus": 5.0e6,
+            "poisson_ratio": 0.3,
+            "restitution": 0.2,
+            "wall_restitution": 0.2,
+            "friction": 0.84,
+            "wall_friction": 0.4,
+        },
+        "domain": {"size": [0.3, 0.3, 0.15]},
+        "tube": {"diameter": 0.06, "height": 0.06, "lift_speed": 1.0},
+        "time": {"dt": 3.0e-5, "end_time": 0.3},
+        "deposition": {"max_time": 0.2, "min_time": 0.03, "ke_ratio": 1.0e-3},
+        "rest": {"min_time": 0.3},
+        "output": {"frame_interval": 0.1, "series_interval": 0.01, "render_times": [], "checkpoint_interval": 0.1},
+    }
+    res = run(cfg, out=tmp_path / "tube", device="cpu", progress=False)
+    m = res.metrics
+    assert m["runout_radius"] > m["initial_radius"] == 0.03
+    assert res.summary["run"]["narrow_failures"] == 0
+    assert (res.out / "result.h5").exists() and (res.out / "summary.json").exists()
