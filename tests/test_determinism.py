@@ -16,6 +16,20 @@ from sqwarp.state import State
 N_STEPS = 600
 
 
+def _cpu_backend() -> bool:
+    """Whether Warp can compile CPU kernels here (the GPU machines' staged Warp has no CPU compiler)."""
+    try:
+        wp.launch(_probe, dim=1, inputs=[wp.zeros(1, dtype=float, device="cpu")], device="cpu")
+        return True
+    except Exception:
+        return False
+
+
+@wp.kernel
+def _probe(a: wp.array(dtype=float)):
+    a[0] = 1.0
+
+
 def _bed(device: str, *, perturb: float = 0.0, deterministic: bool = False):
     s = Superquadric.from_aspect(1.0, 5.0, 0.01)
     lo, hi = (0.0, 0.0, 0.0), (0.06, 0.06, 0.08)
@@ -33,6 +47,8 @@ def _bed(device: str, *, perturb: float = 0.0, deterministic: bool = False):
 def test_cpu_runs_are_bitwise_repeatable():
     """Two CPU runs of the same dense run give bit-identical states (Warp's CPU backend is serial, so the
     atomic accumulations happen in the same order)."""
+    if not _cpu_backend():
+        pytest.skip("no CPU compiler in this Warp build")
     a = _bed("cpu")
     b = _bed("cpu")
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
@@ -58,6 +74,8 @@ def test_cpu_and_cuda_agree(device):
     the order of the motion itself, orders of magnitude above this."""
     if not device.startswith("cuda"):
         pytest.skip("needs --device cuda")
+    if not _cpu_backend():
+        pytest.skip("no CPU compiler in this Warp build (the staged GPU copy): compare on a machine with both")
     ref, _, _ = _bed("cpu")
     pert, _, _ = _bed("cpu", perturb=1.0e-7)
     dev, _, _ = _bed(device)
