@@ -44,10 +44,9 @@ STATUS_CONTACT = 1
 FLAG_FALLBACK = 1
 FLAG_FAILED = 2
 
-# Counters in the ``stats`` array (int32): failures after fallback, fallbacks run, and contacts.
+# Counters in the ``stats`` array (int32): failures after fallback and fallbacks run.
 STAT_FAILURES = 0
 STAT_FALLBACKS = 1
-STAT_CONTACTS = 2
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,6 @@ closure constants and ignore ``mn``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -330,7 +329,7 @@ def exponent_class(exponents) -> tuple[float, float] | None:
     return None
 
 
-__all__ = ["ShapeFuncs", "shape_funcs", "mean_curvature", "exponent_class", "math"]
+__all__ = ["ShapeFuncs", "shape_funcs", "mean_curvature", "exponent_class"]
 
 
 # ------------------------------------------------------------------------------------------------------------

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
@@ -221,11 +221,6 @@ class Model:
             exponent_class=exponent_class(ex) if n else None,
         )
 
-    def with_material(self, **changes) -> Material:
-        """A copy of the material with fields changed (e.g. ``friction=0`` for the frictionless settling)."""
-        self.material = replace(self.material, **changes)
-        return self.material
-
     @property
     def max_bounding_radius(self) -> float:
         """Largest bounding radius of all particles [m] (host value)."""
@@ -237,8 +232,10 @@ class Model:
         return min((min(s.a, s.b, s.c) for s in set(self.shapes)), default=0.0)
 
     def rayleigh_time_step(self) -> float:
-        """Rayleigh time dt_R = pi R sqrt(rho/G) / (0.1631 nu + 0.8766) with R the smallest semi-axis [s]
-        (LIGGGHTS' superquadric convention, verification-data.md section 1.1)."""
+        """Rayleigh time dt_R = pi R sqrt(rho/G) / (0.1631 nu + 0.8766) with R the smallest semi-axis of all
+        particles [s] (LIGGGHTS' superquadric convention, verification-data.md section 1.1)."""
+        from sqwarp.config import rayleigh_time
+
         mat = self.material
-        G = mat.youngs_modulus / (2.0 * (1.0 + mat.poisson_ratio))
-        return math.pi * self.min_semi_axis * math.sqrt(mat.density / G) / (0.1631 * mat.poisson_ratio + 0.8766)
+        props = {"youngs_modulus": mat.youngs_modulus, "poisson_ratio": mat.poisson_ratio, "density": mat.density}
+        return min(rayleigh_time(s, props) for s in set(self.shapes))

@@ -272,8 +272,6 @@ def run(
         state.time = float(meta["time"])
         step = int(meta["step"])
         E_p0 = float(meta["E_p0"])
-        if not cfg.particles:
-            gate_removed = True
     else:
         if cfg.particles:
             ps = cfg.particles
@@ -304,21 +302,21 @@ def run(
             bar.done()
             x, q, v, w = prep.x, prep.q, prep.v, prep.w
             prep_report = prep.report
+            sh = column_shape(cfg)
             write_prepared(
                 prep_path,
                 x,
                 q,
                 v,
                 w,
-                np.tile([column_shape(cfg).a, column_shape(cfg).b, column_shape(cfg).c], (len(x), 1)),
-                np.tile([column_shape(cfg).m, column_shape(cfg).n], (len(x), 1)),
+                np.tile([sh.a, sh.b, sh.c], (len(x), 1)),
+                np.tile([sh.m, sh.n], (len(x), 1)),
                 {"report": json.dumps(prep_report), "config": cfg.to_toml()},
             )
         model, state, solver = _build_collapse(cfg, device, x, q, v, w)
         step = 0
         state.time = 0.0
         if not cfg.particles:
-            gate_removed = True
             col = cfg.sections["column"]
             if cfg.sections["run"]["kind"] == "tube":
                 solver.set_wall_velocity(GATE, (0.0, 0.0, cfg.sections["tube"]["lift_speed"]))
@@ -329,7 +327,6 @@ def run(
         from sqwarp.kernels.integrate import energies
 
         E_p0 = energies(model, state)["potential"]
-    _ = gate_removed if not cfg.particles else None
     solver.check_interval = sched["block"]
     semi = model.semi_axes.numpy()
     semi_min = semi.min(axis=1).astype(np.float64)
