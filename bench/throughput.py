@@ -13,6 +13,7 @@ blocks on CUDA). Writes one JSON per case to ``--out`` and prints a table.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -34,7 +35,9 @@ def parse_shape(tag: str) -> tuple[float, float]:
     return float(m.group(1)), float(m.group(2))
 
 
-def build_case(A: float, B: float, n: int, device: str, *, d_eq: float = 3.17e-3, seed: int = 0):
+def build_case(
+    A: float, B: float, n: int, device: str, *, d_eq: float = 3.17e-3, seed: int = 0, snapshot: str = "device"
+):
     """A model, state and solver for ``n`` particles on a lattice in a box (floor + 4 side walls)."""
     from sqwarp.model import Material, Model
     from sqwarp.scene.packing import box_walls, lattice_pack
@@ -65,13 +68,17 @@ def build_case(A: float, B: float, n: int, device: str, *, d_eq: float = 3.17e-3
     model = Model.from_shapes([shape] * n, material=mat, device=device, walls=box_walls(lo, hi))
     state = State(n, device)
     state.set_from_numpy(x, q)
-    solver = Solver(model, 1.0e-5, check_interval=100)
+    solver = Solver(model, 1.0e-5, check_interval=100, snapshot=snapshot)
     return model, state, solver
 
 
-def run_case(tag: str, n: int, device: str, steps: int, settle_steps: int) -> dict:
+def run_case(tag: str, n: int, device: str, steps: int, settle_steps: int, snapshot: str = "device") -> dict:
     A, B = parse_shape(tag)
-    model, state, solver = build_case(A, B, n, device)
+    dev = wp.get_device(device)
+    gc.collect()
+    wp.synchronize_device(device)
+    mem0 = int(wp.get_mempool_used_mem_current(dev)) if dev.is_cuda and wp.is_mempool_enabled(dev) else None
+    model, state, solver = build_case(A, B, n, device, snapshot=snapshot)
     t0 = time.perf_counter()
     solver.simulate(state, settle_steps)  # settling (includes compilation and the first graph capture)
     wp.synchronize_device(device)
@@ -87,13 +94,17 @@ def run_case(tag: str, n: int, device: str, steps: int, settle_steps: int) -> di
     status = solver.contacts.status.numpy()
     count = int(min(solver.pairs.pair_count.numpy()[0], solver.pairs.capacity))
     contact = status[:count] == 1
-    iters = solver.contacts.iterations.numpy()[:count]
+    iters = solver.contacts.iterations_numpy()[:count]
     st1 = solver.contacts.stats.numpy()
     solves = max(1, int(contact.sum()) * steps)
-    dev = wp.get_device(device)
+    # device memory held by this case: the mempool's current use after the timed steps minus its use before the
+    # case was built (everything is pre-allocated, so this is the steady footprint; the pool's high-water mark is
+    # process-wide and would include earlier cases and the baseline)
     mem = None
-    if dev.is_cuda:
-        mem = int(wp.get_mempool_used_mem_high(dev)) if hasattr(wp, "get_mempool_used_mem_high") else None
+    if mem0 is not None:
+        wp.synchronize_device(device)
+        mem = int(wp.get_mempool_used_mem_current(dev)) - mem0
+    parts = solver.memory_report(state)
     return {
         "case": tag,
         "device": device,
@@ -113,8 +124,11 @@ def run_case(tag: str, n: int, device: str, steps: int, settle_steps: int) -> di
         "fallback_rate": float(st1[1] - st0[1]) / solves,
         "failure_rate": float(st1[0] - st0[0]) / solves,
         "pair_list_rebuilds": int(solver.pairs.rebuild_count.numpy()[0]) - rb0,
-        "peak_device_memory_bytes_per_particle": (mem / n) if mem else None,
+        "device_memory_bytes_per_particle": (mem / n) if mem else None,
+        "array_bytes_per_particle_by_part": {k: v / n for k, v in parts.items()} if parts else None,
         "graph_capture": bool(solver.use_graph),
+        "snapshot": snapshot,
+        "pair_list_capacity_per_particle": solver.pairs.capacity / n,
         "host": platform.node(),
     }
 
@@ -162,6 +176,7 @@ def main() -> None:
     ap.add_argument("--shapes", nargs="+", default=["A1-B2", "A1-B5"])
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--settle-steps", type=int, default=6000)
+    ap.add_argument("--snapshot", choices=("device", "host"), default="device", help="rollback copies' location")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     ap.add_argument(
         "--baseline",
@@ -185,12 +200,13 @@ def main() -> None:
             json.dump(base, fh, indent=2)
     for n in args.n:
         for tag in args.shapes:
-            r = run_case(tag, n, args.device, args.steps, args.settle_steps)
+            r = run_case(tag, n, args.device, args.steps, args.settle_steps, args.snapshot)
             if base is not None:
                 r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
                 r["ratio_to_example_dem"] = r["particle_steps_per_s"] / base["particle_steps_per_s"]
             rows.append(r)
-            name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}.json"
+            suffix = "_hostsnap" if args.snapshot == "host" else ""
+            name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}{suffix}.json"
             with open(os.path.join(args.out, name), "w") as fh:
                 json.dump(r, fh, indent=2)
             print(

@@ -80,6 +80,20 @@ def rolling_torque(w_rel: wp.vec3, fn: float, r_star: float, inertia_scale: floa
 
 
 @wp.func
+def hertz_stiffness(r_star: float, law: ContactLaw) -> float:
+    """Hertz normal stiffness ``K = 4/3 E* sqrt(R*)`` [N/m^1.5] (elastic force ``K delta^1.5``)."""
+    return 4.0 / 3.0 * law.E_star * wp.sqrt(r_star)
+
+
+@wp.func
+def pair_radius(r_a: float, r_eq_a: float, r_b: float, r_eq_b: float, law: ContactLaw) -> float:
+    """Effective radius ``R* = R_A R_B / (R_A + R_B)`` [m] of the two clamped curvature radii."""
+    ra = clamp_radius(r_a, r_eq_a, law)
+    rb = clamp_radius(r_b, r_eq_b, law)
+    return ra * rb / (ra + rb)
+
+
+@wp.func
 def hertz_mindlin(
     delta: float,
     vn: float,
@@ -108,7 +122,7 @@ def hertz_mindlin(
         elastic energy [J]).
     """
     sd = wp.sqrt(delta)
-    K = 4.0 / 3.0 * law.E_star * wp.sqrt(r_star)
+    K = hertz_stiffness(r_star, law)
     fe = K * delta * sd
     cn = law.damping * wp.sqrt(K * m_star) * wp.sqrt(sd)
     fn = fe - cn * vn
@@ -168,7 +182,6 @@ def pair_forces(
     torque: wp.array(dtype=wp.vec3),
     dissipated: wp.array(dtype=wp.float64),
     normal_force: wp.array(dtype=float),
-    elastic_energy: wp.array(dtype=float),
 ):
     p = wp.tid()
     if p >= wp.min(pair_count[0], pair_i.shape[0]):
@@ -177,7 +190,6 @@ def pair_forces(
         hist_xi[p] = wp.vec3(0.0)
         hist_es[p] = 0.0
         normal_force[p] = 0.0
-        elastic_energy[p] = 0.0
         return
     i = pair_i[p]
     j = pair_j[p]
@@ -190,9 +202,7 @@ def pair_forces(
     vn = wp.dot(vrel, n)
     vt = vrel - n * vn
     rr = radii[p]
-    Ra = clamp_radius(rr[0], equivalent_radius[i], law)
-    Rb = clamp_radius(rr[1], equivalent_radius[j], law)
-    r_star = Ra * Rb / (Ra + Rb)
+    r_star = pair_radius(rr[0], equivalent_radius[i], rr[1], equivalent_radius[j], law)
     mi = mass[i]
     mj = mass[j]
     m_star = mi * mj / (mi + mj)
@@ -200,7 +210,6 @@ def pair_forces(
     hist_xi[p] = xi
     hist_es[p] = es
     normal_force[p] = fn
-    elastic_energy[p] = el
     fb = n * fn + ft  # force on B
     wp.atomic_add(f, j, fb)
     wp.atomic_sub(f, i, fb)
@@ -262,6 +271,54 @@ def launch_pair_forces(model, state, pairs, contacts, law: ContactLaw, dt: float
             contacts.hist_xi,
             contacts.hist_es,
         ],
-        outputs=[state.f, state.t, state.dissipated, contacts.normal_force, contacts.elastic_energy],
+        outputs=[state.f, state.t, state.dissipated, contacts.normal_force],
+        device=model.device,
+    )
+
+
+@wp.kernel(enable_backward=False)
+def pair_elastic_energy(
+    pair_i: wp.array(dtype=wp.int32),
+    pair_j: wp.array(dtype=wp.int32),
+    pair_count: wp.array(dtype=wp.int32),
+    status: wp.array(dtype=wp.int32),
+    overlap: wp.array(dtype=float),
+    radii: wp.array(dtype=wp.vec2),
+    equivalent_radius: wp.array(dtype=float),
+    law: ContactLaw,
+    hist_es: wp.array(dtype=float),
+    # outputs
+    energy: wp.array(dtype=float),
+):
+    """Elastic energy stored in each slot's contact [J]: ``2/5 K delta^2.5`` (Hertz, with the R* the last force
+    evaluation used) plus the tangential spring energy; 0 for slots that do not touch."""
+    p = wp.tid()
+    if p >= wp.min(pair_count[0], pair_i.shape[0]) or status[p] != STATUS_CONTACT:
+        energy[p] = 0.0
+        return
+    rr = radii[p]
+    r_star = pair_radius(rr[0], equivalent_radius[pair_i[p]], rr[1], equivalent_radius[pair_j[p]], law)
+    d = overlap[p]
+    energy[p] = 0.4 * hertz_stiffness(r_star, law) * d * d * wp.sqrt(d) + hist_es[p]
+
+
+def launch_pair_elastic_energy(model, pairs, contacts, law: ContactLaw, energy: wp.array) -> None:
+    """Per-slot elastic energy of the current contacts into ``energy`` (float32, shape (capacity,)), evaluated on
+    demand (output samples) rather than stored every step."""
+    wp.launch(
+        pair_elastic_energy,
+        dim=pairs.capacity,
+        inputs=[
+            pairs.pair_i,
+            pairs.pair_j,
+            pairs.pair_count,
+            contacts.status,
+            contacts.overlap,
+            contacts.radii,
+            model.equivalent_radius,
+            law,
+            contacts.hist_es,
+        ],
+        outputs=[energy],
         device=model.device,
     )

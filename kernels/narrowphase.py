@@ -43,6 +43,8 @@ STATUS_NONE = 0
 STATUS_CONTACT = 1
 FLAG_FALLBACK = 1
 FLAG_FAILED = 2
+# ``info`` packs the flags (bits 0-1) and the Newton iterations of both solves (bits 2 and up) into one int32
+INFO_ITER_SHIFT = 2
 
 # Counters in the ``stats`` array (int32): failures after fallback and fallbacks run.
 STAT_FAILURES = 0
@@ -299,8 +301,7 @@ def make_narrowphase_kernel(exponents: tuple[float, float] | None, settings: Nar
         point_a: wp.array(dtype=wp.vec3),
         point_b: wp.array(dtype=wp.vec3),
         radii: wp.array(dtype=wp.vec2),
-        iterations: wp.array(dtype=wp.int32),
-        flags: wp.array(dtype=wp.int32),
+        info: wp.array(dtype=wp.int32),
         stats: wp.array(dtype=wp.int32),
     ):
         p = wp.tid()
@@ -313,8 +314,7 @@ def make_narrowphase_kernel(exponents: tuple[float, float] | None, settings: Nar
         d = xb - xa
         status[p] = STATUS_NONE
         overlap[p] = 0.0
-        iterations[p] = 0
-        flags[p] = 0
+        info[p] = 0
         if wp.length(d) >= bounding_radius[i] + bounding_radius[j]:
             return
         qa = q[i]
@@ -362,8 +362,7 @@ def make_narrowphase_kernel(exponents: tuple[float, float] | None, settings: Nar
             # pair is continued from its warm start next step
             fl = fl | FLAG_FAILED
             wp.atomic_add(stats, STAT_FAILURES, 1)
-        flags[p] = fl
-        iterations[p] = ita + itb
+        info[p] = fl | ((ita + itb) << INFO_ITER_SHIFT)
         normal[p] = n
         point_a[p] = pa
         point_b[p] = pb
@@ -407,8 +406,7 @@ def launch_narrowphase(kernel, model, state, pairs, contacts) -> None:
             contacts.point_a,
             contacts.point_b,
             contacts.radii,
-            contacts.iterations,
-            contacts.flags,
+            contacts.info,
             contacts.stats,
         ],
         device=model.device,

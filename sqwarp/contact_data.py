@@ -16,9 +16,11 @@ class ContactData:
 
     Geometry outputs of the narrow phase (valid where ``status == 1``): ``normal`` (vec3, from the pair's first
     particle i to j), ``overlap`` [m], ``point_a``/``point_b`` (the deepest points on i and j, world frame [m]),
-    ``radii`` (vec2, curvature radii of i and j at their points [m], unclamped), ``iterations`` (Newton
-    iterations of both solves), ``flags`` (bit 0 fallback used, bit 1 failed).
-    Contact law outputs: ``normal_force`` [N], ``elastic_energy`` [J].
+    ``radii`` (vec2, curvature radii of i and j at their points [m], unclamped), ``info`` (int32: bits 0-1 the
+    flags, bit 0 fallback used, bit 1 failed; bits 2 and up the Newton iterations of both solves; read them with
+    :meth:`flags_numpy` and :meth:`iterations_numpy`).
+    Contact law output: ``normal_force`` [N] (the elastic energy is evaluated on demand,
+    ``Solver.pair_elastic_energy``).
     Persistent: ``warm_a``/``warm_b`` (last deepest points in each body's frame [m]), ``warm_flag`` (1 if they
     converged), ``hist_xi`` (tangential spring displacement, world frame [m]), ``hist_es`` (its energy [J]).
     ``stats`` (int32, 4): failures after fallback, fallbacks run, (reserved), (reserved), cumulative until reset.
@@ -38,17 +40,22 @@ class ContactData:
         self.point_a = wp.zeros(cap, dtype=wp.vec3, device=d)
         self.point_b = wp.zeros(cap, dtype=wp.vec3, device=d)
         self.radii = wp.zeros(cap, dtype=wp.vec2, device=d)
-        self.iterations = wp.zeros(cap, dtype=wp.int32, device=d)
-        self.flags = wp.zeros(cap, dtype=wp.int32, device=d)
+        self.info = wp.zeros(cap, dtype=wp.int32, device=d)
         self.normal_force = wp.zeros(cap, dtype=float, device=d)
-        self.elastic_energy = wp.zeros(cap, dtype=float, device=d)
         self.warm_a = wp.zeros(cap, dtype=wp.vec3, device=d)
         self.warm_b = wp.zeros(cap, dtype=wp.vec3, device=d)
         self.warm_flag = wp.zeros(cap, dtype=wp.int32, device=d)
         self.hist_xi = wp.zeros(cap, dtype=wp.vec3, device=d)
         self.hist_es = wp.zeros(cap, dtype=float, device=d)
-        # previous build's persistent data, the source of the remap gather
-        self.old = {name: wp.zeros_like(getattr(self, name)) for name in PERSISTENT}
+        # one scratch buffer (12 bytes per slot, the largest persistent element) for the remap gather, reused
+        # for each persistent array in turn through typed views of the same memory: 12 instead of 44 bytes per
+        # slot for the previous build's copies
+        self._scratch = wp.zeros(cap, dtype=wp.vec3, device=d)
+        self._views = {
+            wp.vec3: self._scratch,
+            wp.float32: wp.array(ptr=self._scratch.ptr, dtype=wp.float32, shape=(cap,), device=d),
+            wp.int32: wp.array(ptr=self._scratch.ptr, dtype=wp.int32, shape=(cap,), device=d),
+        }
 
     def grow(self, capacity: int) -> None:
         """Reallocate to a larger capacity, keeping the persistent data of the existing slots."""
@@ -59,18 +66,45 @@ class ContactData:
         for name, a in keep.items():
             wp.copy(getattr(self, name), a, count=n)
 
-    def save_persistent(self) -> None:
-        """Copy the persistent arrays to ``old`` (before a pair-list rebuild). Launch-only."""
+    def carry_over(self, pairs) -> None:
+        """Re-index every persistent array to the pair list just built (``pairs.remap``: new slot -> previous
+        slot; zero for new pairs), one array at a time through the scratch buffer. Launch-only (capturable).
+
+        Args:
+            pairs: the :class:`sqwarp.contacts.PairList`, right after its ``build``.
+        """
+        from sqwarp.kernels.broadphase import gather_pair_data
+
         for name in PERSISTENT:
-            wp.copy(self.old[name], getattr(self, name))
+            a = getattr(self, name)
+            tmp = self._views[a.dtype]
+            wp.copy(tmp, a)
+            gather_pair_data(pairs, tmp, a)
+
+    def scratch_float(self) -> wp.array:
+        """The scratch buffer as float32 (shape (capacity,)); free between steps, overwritten by a rebuild."""
+        return self._views[wp.float32]
+
+    def nbytes(self) -> int:
+        """Device bytes held by the per-slot arrays (scratch included)."""
+        return sum(a.capacity for a in self.arrays().values()) + self._scratch.capacity
 
     def arrays(self) -> dict[str, wp.array]:
         """Every per-slot array by name."""
-        names = (
-            "status normal overlap point_a point_b radii iterations flags normal_force elastic_energy".split()
-            + list(PERSISTENT)
-        )
+        names = "status normal overlap point_a point_b radii info normal_force".split() + list(PERSISTENT)
         return {n: getattr(self, n) for n in names}
+
+    def flags_numpy(self) -> np.ndarray:
+        """Per-slot flags (int32, shape (capacity,)): bit 0 fallback used, bit 1 failed. Synchronises."""
+        from sqwarp.kernels.narrowphase import INFO_ITER_SHIFT
+
+        return self.info.numpy() & ((1 << INFO_ITER_SHIFT) - 1)
+
+    def iterations_numpy(self) -> np.ndarray:
+        """Per-slot Newton iterations of both solves (int32, shape (capacity,)). Synchronises."""
+        from sqwarp.kernels.narrowphase import INFO_ITER_SHIFT
+
+        return self.info.numpy() >> INFO_ITER_SHIFT
 
     def stats_numpy(self) -> np.ndarray:
         """Host copy of the counters (synchronises)."""

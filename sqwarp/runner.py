@@ -117,7 +117,7 @@ def _sample(solver, state, model, semi_min: np.ndarray, diag0: tuple[int, int]) 
     pj = solver.pairs.pair_j.numpy()[:cnt][touching]
     fn = c.normal_force.numpy()[:cnt][touching]
     ov = c.overlap.numpy()[:cnt][touching]
-    el = float(np.sum(c.elastic_energy.numpy()[:cnt][touching], dtype=np.float64))
+    el = float(np.sum(solver.pair_elastic_energy().numpy()[:cnt][touching], dtype=np.float64))
     wall_c = solver.walls.contact.numpy()
     el += float(np.sum(solver.walls.elastic.numpy()[wall_c == 1], dtype=np.float64))
     n = model.particle_count
@@ -422,9 +422,12 @@ def run(
     stopped = "end_time"
     pairs = np.zeros((0, 2), np.int64)
     t_end = sched["end"] * dt
+    step0, t_loop0, t_solver = step, time.perf_counter(), 0.0
     while step < sched["end"]:
         n = min(sched["series"], sched["end"] - step)
-        solver.simulate(state, n)
+        t0 = time.perf_counter()
+        solver.simulate(state, n)  # returns after its last host check, i.e. synchronised
+        t_solver += time.perf_counter() - t0
         step += n
         state.time = step * dt  # exact multiple of dt (the solver accumulates in floating point)
         diag = (solver.diagnostics.narrow_failures, solver.diagnostics.narrow_fallbacks)
@@ -450,6 +453,7 @@ def run(
             stopped = "rest"
             break
     bar.done()
+    t_loop = time.perf_counter() - t_loop0
     if step % sched["frame"] != 0:
         write_frame()
     checkpoint()
@@ -464,6 +468,10 @@ def run(
             "warp_version": wp.__version__,
             "device": wp.get_device(device).name,
             "wall_time_s": time.perf_counter() - t_wall0,
+            "collapse_wall_time_s": t_loop,
+            # steps/s of the collapse (or run) phase: with output and checks, and of the solver alone
+            "collapse_steps_per_s": (step - step0) / t_loop if t_loop > 0 else None,
+            "solver_steps_per_s": (step - step0) / t_solver if t_solver > 0 else None,
             "steps": step,
             "simulated_time_s": state.time,
             "particle_count": model.particle_count,

@@ -28,8 +28,12 @@ import warp as wp
 
 from sqwarp.contact_data import ContactData
 from sqwarp.contacts import PairList
-from sqwarp.kernels.broadphase import gather_pair_data
-from sqwarp.kernels.contact_force import ContactLaw, launch_pair_forces, make_contact_law
+from sqwarp.kernels.contact_force import (
+    ContactLaw,
+    launch_pair_elastic_energy,
+    launch_pair_forces,
+    make_contact_law,
+)
 from sqwarp.kernels.integrate import integrate_particles
 from sqwarp.kernels.narrowphase import NarrowphaseSettings, launch_narrowphase, make_narrowphase_kernel
 from sqwarp.kernels.walls import WallArrays, launch_move_walls, launch_wall_forces, make_wall_kernel
@@ -83,6 +87,9 @@ class Solver:
         settings: narrow-phase iteration settings.
         check_interval: steps per block between host checks (and per captured CUDA graph).
         use_graph: capture blocks as CUDA graphs (CUDA devices only; default True there).
+        snapshot: where the block-start copies for a rollback live: ``"device"`` (default) or ``"host"``
+            (pinned host memory: about 400 bytes per particle less device memory, for the largest systems, at the
+            cost of two device-host copies of the persistent arrays per block).
         deterministic: make GPU runs bitwise repeatable: the floating-point atomic accumulations of the pair
             forces (and of the energy sums) use Warp's deterministic mode (scatter, sort, reduce) instead of
             order-dependent atomics. CPU runs are deterministic either way. Process-wide: it sets the options
@@ -100,9 +107,13 @@ class Solver:
         check_interval: int = 50,
         use_graph: bool | None = None,
         deterministic: bool = False,
+        snapshot: str = "device",
     ) -> None:
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive finite time step [s], got {dt}")
+        if snapshot not in ("device", "host"):
+            raise ValueError(f"snapshot must be 'device' or 'host', got {snapshot!r}")
+        self.snapshot = snapshot
         self.model = model
         self.dt = float(dt)
         self.device = model.device
@@ -180,10 +191,8 @@ class Solver:
     # ------------------------------------------------------------------------------------------------- the step
     def rebuild_pairs(self, state: State) -> None:
         """Rebuild the pair list and carry each surviving pair's warm start and tangential history over."""
-        self.contacts.save_persistent()
         self.pairs.build(state.x, self.model.bounding_radius, self.r_max)
-        for name, old in self.contacts.old.items():
-            gather_pair_data(self.pairs, old, getattr(self.contacts, name))
+        self.contacts.carry_over(self.pairs)
 
     def step(self, state: State) -> None:
         """Advance ``state`` by one time step ``dt`` (launches only; capturable)."""
@@ -208,6 +217,14 @@ class Solver:
         state.f.zero_()
         state.t.zero_()
 
+    def pair_elastic_energy(self) -> wp.array:
+        """Elastic energy [J] stored in each pair-list slot's contact at the last force evaluation (float32,
+        shape (capacity,), 0 where not touching). Computed on demand into a scratch buffer: valid until the next
+        step."""
+        out = self.contacts.scratch_float()
+        launch_pair_elastic_energy(self.model, self.pairs, self.contacts, self.law_pp, out)
+        return out
+
     # ------------------------------------------------------------------------------------------------- run loop
     def _persistent_arrays(self, state: State) -> list[wp.array]:
         p, c, w = self.pairs, self.contacts, self.walls
@@ -222,11 +239,44 @@ class Solver:
         arrs = self._persistent_arrays(state)
         key = (id(state), self.pairs.capacity)
         if getattr(self, "_snap_key", None) != key:
-            self._snap = [wp.empty_like(a) for a in arrs]
+            if self.snapshot == "host" and wp.get_device(self.device).is_cuda:
+                self._snap = [wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=True) for a in arrs]
+            else:
+                self._snap = [wp.empty_like(a) for a in arrs]
             self._snap_key = key
         for a, s in zip(arrs, self._snap):
             wp.copy(s, a)
         return arrs, self._snap
+
+    def memory_report(self, state: State | None = None) -> dict[str, int]:
+        """Device bytes held, by part: ``model``, ``state`` (if given), ``walls``, ``grid`` (cell grid and scan
+        scratch), ``pairs`` (pair list and remap), ``contacts`` (per-slot arrays), ``snapshot`` (rollback copies,
+        0 when they live on the host)."""
+
+        def owned(obj, seen):
+            total = 0
+            for v in vars(obj).values():
+                items = v.values() if isinstance(v, dict) else v if isinstance(v, (list, tuple)) else [v]
+                for a in items:
+                    if isinstance(a, wp.array) and a.deleter is not None and id(a) not in seen:
+                        if a.device == wp.get_device(self.device):
+                            seen.add(id(a))
+                            total += a.capacity
+            return total
+
+        seen: set[int] = set()
+        grid = owned(self.pairs.grid, seen)
+        rep = {
+            "model": owned(self.model, seen),
+            "walls": owned(self.walls, seen),
+            "grid": grid,
+            "pairs": owned(self.pairs, seen),
+            "contacts": owned(self.contacts, seen),
+            "snapshot": sum(a.capacity for a in getattr(self, "_snap", []) if a.device == wp.get_device(self.device)),
+        }
+        if state is not None:
+            rep["state"] = owned(state, seen)
+        return rep
 
     def _run_block(self, state: State, steps: int) -> None:
         if self.use_graph and steps == self.check_interval:

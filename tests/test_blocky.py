@@ -401,7 +401,7 @@ def _collide(device: str, rng: np.random.Generator) -> _Run:
     def total_energy(s: Solver) -> float:
         en = energies(model, st)
         n = int(s.pairs.valid_count.numpy()[0])
-        el = s.contacts.elastic_energy.numpy()[:n] * (s.contacts.status.numpy()[:n] == 1)
+        el = s.pair_elastic_energy().numpy()[:n] * (s.contacts.status.numpy()[:n] == 1)
         return en["kinetic_translational"] + en["kinetic_rotational"] + float(el.sum())
 
     # the start must be contact-free (the narrow phase of a step sees its start state)

@@ -82,7 +82,7 @@ def test_narrowphase_against_oracle(device, A, B):
     assert c2.stats.numpy()[0] == 0
     assert ok2[keep].all() and ang2[keep].max() < 1.0
     # a warm start needs few iterations (quadratic convergence from a nearby point)
-    it = c2.iterations.numpy()[keep]
+    it = c2.iterations_numpy()[keep]
     assert np.mean(it) < 6.0
 
 
@@ -112,7 +112,7 @@ def test_sphere_limit_exact(device):
     assert np.abs(c.normal.numpy() - u).max() < 1e-6
     pa = c.point_a.numpy()
     assert np.abs(pa - u * ra).max() < 1e-6 * ra
-    assert np.all((c.flags.numpy() & FLAG_FALLBACK) == 0)
+    assert np.all((c.flags_numpy() & FLAG_FALLBACK) == 0)
 
 
 def test_mixed_exponent_class(device):

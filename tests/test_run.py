@@ -65,10 +65,21 @@ REQUIRED_METRICS = [
 ]
 
 
+def _tiny(device: str) -> dict:
+    """TINY on ``device``: CUDA runs use the deterministic mode, so resume and rerun can be compared bitwise there
+    too (CPU runs are deterministic by default)."""
+    import copy
+
+    cfg = copy.deepcopy(TINY)
+    if device != "cpu":
+        cfg["solver"] = {"deterministic": True}
+    return cfg
+
+
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
+def tiny_run(tmp_path_factory, device):
     out = tmp_path_factory.mktemp("runs") / "tiny"
-    res = run(TINY, out=out, device="cpu", progress=False)
+    res = run(_tiny(device), out=out, device=device, progress=False)
     return res
 
 
@@ -101,8 +112,7 @@ def test_run_directory_complete(tiny_run):
     assert s["run"]["particle_count"] == n and s["run"]["steps"] > 0
     assert s["run"]["narrow_failures"] == 0
     assert "config" in s and "metrics" in s
-    import pyvista as pv
-
+    pv = pytest.importorskip("pyvista")
     mesh = pv.read(out / "vtk" / "particles_000000.vtp")
     assert mesh.n_points == n and "speed" in mesh.point_data and "quaternion" in mesh.point_data
     reader = pv.get_reader(out / "vtk" / "particles.pvd")
@@ -130,7 +140,8 @@ def test_energy_balance(tiny_run):
 
 def test_render_outputs(tiny_run, tmp_path):
     """`sqwarp render` writes a velocity snapshot of the configured window size and a series plot, not blank."""
-    from PIL import Image
+    pytest.importorskip("pyvista")
+    Image = pytest.importorskip("PIL.Image")
 
     rc = main(["render", str(tiny_run.out)])
     assert rc == 0
@@ -144,14 +155,14 @@ def test_render_outputs(tiny_run, tmp_path):
     assert snap.size == (1600, 600)
 
 
-def test_resume_reproduces_uninterrupted(tiny_run, tmp_path):
+def test_resume_reproduces_uninterrupted(tiny_run, tmp_path, device):
     """A run killed after its second checkpoint and resumed with --resume ends in exactly the state of the
     uninterrupted run (CPU runs are deterministic and the checkpoint holds every persistent array: state, pair
     list, warm starts, tangential histories, walls), and its series continue without a gap or a duplicate."""
     out = tmp_path / "killed"
     with pytest.raises(RunAborted):
-        run(TINY, out=out, device="cpu", progress=False, abort_after_checkpoints=3)
-    res = run(TINY, out=out, device="cpu", progress=False, resume=True)
+        run(_tiny(device), out=out, device=device, progress=False, abort_after_checkpoints=3)
+    res = run(_tiny(device), out=out, device=device, progress=False, resume=True)
     with h5py.File(tiny_run.out / "result.h5", "r") as a, h5py.File(res.out / "result.h5", "r") as b:
         for k in ("position", "quaternion", "velocity", "angular_velocity"):
             assert np.array_equal(a["frames"][k][-1], b["frames"][k][-1]), k
@@ -161,7 +172,7 @@ def test_resume_reproduces_uninterrupted(tiny_run, tmp_path):
     assert res.summary["run"]["resumed"] is True
 
 
-def test_cli_run_and_no_overwrite(tmp_path, capsys):
+def test_cli_run_and_no_overwrite(tmp_path, capsys, device):
     """`sqwarp run` on an explicit-particle verification scene succeeds (exit 0), refuses to overwrite the
     run directory a second time (exit 2) and accepts --overwrite."""
     cfg = {
@@ -180,10 +191,10 @@ def test_cli_run_and_no_overwrite(tmp_path, capsys):
     p = tmp_path / "drop.toml"
     p.write_text(dumps_toml(cfg))
     out = tmp_path / "drop"
-    assert main(["run", str(p), "--out", str(out), "--device", "cpu", "--quiet"]) == 0
+    assert main(["run", str(p), "--out", str(out), "--device", device, "--quiet"]) == 0
     assert (out / "result.h5").exists()
-    assert main(["run", str(p), "--out", str(out), "--device", "cpu", "--quiet"]) == 2
-    assert main(["run", str(p), "--out", str(out), "--device", "cpu", "--quiet", "--overwrite"]) == 0
+    assert main(["run", str(p), "--out", str(out), "--device", device, "--quiet"]) == 2
+    assert main(["run", str(p), "--out", str(out), "--device", device, "--quiet", "--overwrite"]) == 0
 
 
 def test_version_and_help(capsys):
@@ -199,15 +210,14 @@ def test_version_and_help(capsys):
         assert e.value.code == 0
 
 
-def test_rerun_from_prepared_column(tiny_run, tmp_path):
+def test_rerun_from_prepared_column(tiny_run, tmp_path, device):
     """column.prepared starts the collapse from a saved prepared.h5 (no deposition) and reproduces the original
     run's collapse exactly on the CPU (same initial state, deterministic CPU run); a missing file is a config
     error naming the key."""
-    import copy
 
-    cfg = copy.deepcopy(TINY)
+    cfg = _tiny(device)
     cfg["column"]["prepared"] = str(tiny_run.out / "prepared.h5")
-    res = run(cfg, out=tmp_path / "rerun", device="cpu", progress=False)
+    res = run(cfg, out=tmp_path / "rerun", device=device, progress=False)
     assert res.summary["preparation"]["prepared_from"].endswith("prepared.h5")
     with h5py.File(tiny_run.out / "result.h5", "r") as a, h5py.File(res.out / "result.h5", "r") as b:
         assert np.array_equal(a["frames/position"][-1], b["frames/position"][-1])
@@ -216,7 +226,7 @@ def test_rerun_from_prepared_column(tiny_run, tmp_path):
         load_config(cfg)
 
 
-def test_tiny_tube_collapse(tmp_path):
+def test_tiny_tube_collapse(tmp_path, device):
     """The Man et al. workflow in miniature: cubes (B = 8) deposited inside a cylinder, the cylinder lifted, the
     column spreading on the floor. The run directory is complete and the deposit reaches beyond the tube radius
     (R_f > R_0) with no narrow-phase failure."""
@@ -239,7 +249,7 @@ def test_tiny_tube_collapse(tmp_path):
         "rest": {"min_time": 0.3},
         "output": {"frame_interval": 0.1, "series_interval": 0.01, "render_times": [], "checkpoint_interval": 0.1},
     }
-    res = run(cfg, out=tmp_path / "tube", device="cpu", progress=False)
+    res = run(cfg, out=tmp_path / "tube", device=device, progress=False)
     m = res.metrics
     assert m["runout_radius"] > m["initial_radius"] == 0.03
     assert res.summary["run"]["narrow_failures"] == 0

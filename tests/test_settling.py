@@ -173,7 +173,7 @@ def _energy_terms(solver: Solver, model: Model, state: State) -> dict[str, float
     e = energies(model, state)
     pc = int(solver.pairs.pair_count.numpy()[0])
     touching = solver.contacts.status.numpy()[:pc] == 1
-    e["elastic_pairs"] = float(np.sum(solver.contacts.elastic_energy.numpy()[:pc][touching].astype(np.float64)))
+    e["elastic_pairs"] = float(np.sum(solver.pair_elastic_energy().numpy()[:pc][touching].astype(np.float64)))
     e["elastic_walls"] = float(np.sum(solver.walls.elastic.numpy().astype(np.float64)))
     e["kinetic"] = e["kinetic_translational"] + e["kinetic_rotational"]
     e["balance"] = e["total"] + e["elastic_pairs"] + e["elastic_walls"]
