@@ -64,6 +64,7 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
         wall_contact: wp.array(dtype=wp.int32),
         wall_normal_force: wp.array(dtype=float),
         wall_elastic: wp.array(dtype=float),
+        wall_work: wp.array(dtype=wp.float64),
     ):
         i = wp.tid()
         nw = wall_point.shape[0]
@@ -72,6 +73,7 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
         fsum = wp.vec3(0.0)
         tsum = wp.vec3(0.0)
         dsum = float(0.0)
+        wsum = float(0.0)
         for k in range(nw):
             h = i * nw + k
             nrm = wall_normal[k]
@@ -134,6 +136,9 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
                     fsum = fsum + fc
                     tsum = tsum + wp.cross(r, fc) + mr
                     dsum = dsum + diss + dr
+                    # work done on the particle by a moving wall (the dissipation above uses the relative
+                    # velocity, so this closes the energy balance of a lifted tube or a pushed gate)
+                    wsum = wsum + wp.dot(fc, wall_velocity[k]) * dt
                     wall_normal_force[h] = fn
                     wall_elastic[h] = el
             if touching == 0:
@@ -146,6 +151,7 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
             wp.atomic_add(f, i, fsum)
             wp.atomic_add(torque, i, tsum)
             wp.atomic_add(dissipated, i, wp.float64(dsum))
+            wall_work[i] = wall_work[i] + wp.float64(wsum)
 
     _KERNELS[exponents] = wall_forces
     return wall_forces
@@ -199,6 +205,8 @@ class WallArrays:
         self.contact = wp.zeros(n, dtype=wp.int32, device=device)
         self.normal_force = wp.zeros(n, dtype=float, device=device)
         self.elastic = wp.zeros(n, dtype=float, device=device)
+        self.work = wp.zeros(particle_count, dtype=wp.float64, device=device)
+        """Work done on each particle by moving walls since the start [J], float64, shape (N,)."""
         # a model without walls launches over a zero-length view so the kernel loop does nothing
         if self.count == 0:
             self.point = self.point[:0]
@@ -234,7 +242,7 @@ def launch_wall_forces(kernel, model, state, walls: WallArrays, law: ContactLaw,
             walls.hist_xi,
             walls.hist_es,
         ],
-        outputs=[state.f, state.t, state.dissipated, walls.contact, walls.normal_force, walls.elastic],
+        outputs=[state.f, state.t, state.dissipated, walls.contact, walls.normal_force, walls.elastic, walls.work],
         device=model.device,
     )
 

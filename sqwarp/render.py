@@ -280,9 +280,10 @@ def plot_series(png_path: str | os.PathLike, series: Mapping[str, Any], *, E_p0:
         png_path: Output PNG.
         series: Arrays by ``/series`` name (a dict or the ``/series`` group of ``result.h5``): ``time`` [s],
             ``potential_energy``, ``kinetic_energy_translational``, ``kinetic_energy_rotational``,
-            ``dissipated_energy`` [J], optional ``elastic_energy`` [J], ``coordination_number``,
-            ``mean_normal_force`` [N]; missing ones are left out of the plot. The dashed "sum" (energy
-            balance, 1 for a conservative account) is drawn when the four required energies are present.
+            ``dissipated_energy`` [J], optional ``elastic_energy`` and ``wall_work`` [J],
+            ``coordination_number``, ``mean_normal_force`` [N]; missing ones are left out of the plot. The
+            dashed "sum" (energy balance: E_p + E_k + E_d + E_el - W_wall, 1 for a closed account) is drawn when
+            the four required energies are present.
         E_p0: Normalising energy [J] (initial potential energy of the column).
 
     Returns:
@@ -315,6 +316,11 @@ def plot_series(png_path: str | os.PathLike, series: Mapping[str, Any], *, E_p0:
             continue
         total = total + y
         ax_e.plot(t, y / e0, label=lab)
+    W = get("wall_work")
+    if W is not None and np.any(W != 0.0):
+        # work done on the particles by moving walls (a lifted tube): energy put in, so it leaves the sum
+        total = total - W
+        ax_e.plot(t, W / e0, label=r"$W_{wall}$")
     if have_all:
         ax_e.plot(t, total / e0, "k--", lw=0.8, label="sum")
     ax_e.set_xlabel("time [s]")

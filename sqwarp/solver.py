@@ -230,7 +230,7 @@ class Solver:
         p, c, w = self.pairs, self.contacts, self.walls
         arrs = [state.x, state.x_res, state.q, state.v, state.w, state.f, state.t, state.dissipated]
         arrs += [c.warm_a, c.warm_b, c.warm_flag, c.hist_xi, c.hist_es]
-        arrs += [w.point, w.velocity, w.active, w.hist_xi, w.hist_es]
+        arrs += [w.point, w.velocity, w.active, w.hist_xi, w.hist_es, w.work]
         arrs += p.persistent_arrays()
         return arrs
 

@@ -229,7 +229,8 @@ def test_rerun_from_prepared_column(tiny_run, tmp_path, device):
 def test_tiny_tube_collapse(tmp_path, device):
     """The Man et al. workflow in miniature: cubes (B = 8) deposited inside a cylinder, the cylinder lifted, the
     column spreading on the floor. The run directory is complete and the deposit reaches beyond the tube radius
-    (R_f > R_0) with no narrow-phase failure."""
+    (R_f > R_0) with no narrow-phase failure, and while the tube is lifted the energy account closes once the
+    work it does on the particles is counted."""
     cfg = {
         "run": {"name": "tube", "kind": "tube", "seed": 1},
         "shape": {"aspect_ratio": 1.0, "blockiness": 8.0, "d_eq": 0.012},
@@ -254,3 +255,22 @@ def test_tiny_tube_collapse(tmp_path, device):
     assert m["runout_radius"] > m["initial_radius"] == 0.03
     assert res.summary["run"]["narrow_failures"] == 0
     assert (res.out / "result.h5").exists() and (res.out / "summary.json").exists()
+    # energy balance with the lifted tube's work, while the tube is being lifted (work-energy theorem, as in
+    # test_energy_balance: the integrator's O(dt/t_c) error is well below 1 % of the initial potential energy).
+    # The work is real (friction of the tube drawn up through the column: about 20 % of E_p0 here, so leaving it
+    # out would miss by 20x the tolerance). Later, while the cubes spread, the account drifts by a further
+    # ~2 % of E_p0: the non-conservative blocky contact at this soft E (test_blocky.py::test_collision_energy)
+    with h5py.File(res.out / "result.h5", "r") as f:
+        s = {k: f["series"][k][...] for k in f["series"]}
+    total = (
+        s["potential_energy"]
+        + s["kinetic_energy_translational"]
+        + s["kinetic_energy_rotational"]
+        + s["dissipated_energy"]
+        + s["elastic_energy"]
+        - s["wall_work"]
+    )
+    E_p0 = s["potential_energy"][0]
+    lift = s["time"] <= cfg["tube"]["height"] / cfg["tube"]["lift_speed"] + 1e-9
+    assert s["wall_work"][lift][-1] > 0.05 * E_p0
+    assert np.max(np.abs(total[lift] - total[0])) < 1e-2 * E_p0
