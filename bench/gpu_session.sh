@@ -4,6 +4,8 @@
 #   bench  : throughput at N = 1e4, 1e5 (+ the example_dem baseline); bench1m: N = 1e6
 #   bench1m_host: N = 1e6 with the rollback snapshot in pinned host memory (device memory per particle)
 #   bench1e7: N = 1e7, A1-B2 (memory, it runs)
+#   precision: narrow-phase float32 vs float64 against the oracle (bench/precision.py), and throughput with the
+#            float64 narrow phase at N = 1e5 (compare with the float32 figures of "bench")
 #   study  : study cases (CASES, default short A1-B5, the Man et al. tube, tall A1-B2), deposition to rest
 # Results go to $OUT (JSON, logs); the card is named in every JSON.
 set -u
@@ -33,6 +35,12 @@ case "$1" in
     python3 bench/throughput.py --device cuda:0 --n 10000000 --shapes ${SHAPES:-A1-B2} --steps 100 \
       --settle-steps ${SETTLE:-1000} --snapshot host --out "$OUT" 2>&1 | grep -v "^Module\|^   \|took" \
       | tee "$OUT/bench1e7.log"
+    ;;
+  precision)
+    python3 bench/precision.py --device cuda:0 --pairs ${PAIRS:-1000} --tight --out "$OUT" 2>&1 \
+      | grep -v "^Module\|^   \|took" | tee "$OUT/precision.log"
+    python3 bench/throughput.py --device cuda:0 --n 100000 --shapes A1-B2 A1-B5 A3-B2 --steps 500 --precision float64 \
+      --settle-steps ${SETTLE:-12000} --out "$OUT" 2>&1 | grep -v "^Module\|^   \|took" | tee "$OUT/bench_np64.log"
     ;;
   study)
     for c in ${CASES:-short_A1_B5 man2021_cubes_tube tall_A1_B2}; do

@@ -36,7 +36,15 @@ def parse_shape(tag: str) -> tuple[float, float]:
 
 
 def build_case(
-    A: float, B: float, n: int, device: str, *, d_eq: float = 3.17e-3, seed: int = 0, snapshot: str = "device"
+    A: float,
+    B: float,
+    n: int,
+    device: str,
+    *,
+    d_eq: float = 3.17e-3,
+    seed: int = 0,
+    snapshot: str = "device",
+    precision: str = "float32",
 ):
     """A model, state and solver for ``n`` particles on a lattice in a box (floor + 4 side walls)."""
     from sqwarp.model import Material, Model
@@ -68,17 +76,19 @@ def build_case(
     model = Model.from_shapes([shape] * n, material=mat, device=device, walls=box_walls(lo, hi))
     state = State(n, device)
     state.set_from_numpy(x, q)
-    solver = Solver(model, 1.0e-5, check_interval=100, snapshot=snapshot)
+    solver = Solver(model, 1.0e-5, check_interval=100, snapshot=snapshot, precision=precision)
     return model, state, solver
 
 
-def run_case(tag: str, n: int, device: str, steps: int, settle_steps: int, snapshot: str = "device") -> dict:
+def run_case(
+    tag: str, n: int, device: str, steps: int, settle_steps: int, snapshot: str = "device", precision: str = "float32"
+) -> dict:
     A, B = parse_shape(tag)
     dev = wp.get_device(device)
     gc.collect()
     wp.synchronize_device(device)
     mem0 = int(wp.get_mempool_used_mem_current(dev)) if dev.is_cuda and wp.is_mempool_enabled(dev) else None
-    model, state, solver = build_case(A, B, n, device, snapshot=snapshot)
+    model, state, solver = build_case(A, B, n, device, snapshot=snapshot, precision=precision)
     t0 = time.perf_counter()
     solver.simulate(state, settle_steps)  # settling (includes compilation and the first graph capture)
     wp.synchronize_device(device)
@@ -111,6 +121,7 @@ def run_case(tag: str, n: int, device: str, steps: int, settle_steps: int, snaps
         "device_name": dev.name,
         "warp_version": wp.__version__,
         "precision": "float32",
+        "narrowphase_precision": solver.precision,
         "N": n,
         "steps": steps,
         "wall_time_s": wall,
@@ -177,6 +188,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--settle-steps", type=int, default=6000)
     ap.add_argument("--snapshot", choices=("device", "host"), default="device", help="rollback copies' location")
+    ap.add_argument("--precision", choices=("float32", "float64"), default="float32", help="narrow-phase solve")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     ap.add_argument(
         "--baseline",
@@ -200,12 +212,12 @@ def main() -> None:
             json.dump(base, fh, indent=2)
     for n in args.n:
         for tag in args.shapes:
-            r = run_case(tag, n, args.device, args.steps, args.settle_steps, args.snapshot)
+            r = run_case(tag, n, args.device, args.steps, args.settle_steps, args.snapshot, args.precision)
             if base is not None:
                 r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
                 r["ratio_to_example_dem"] = r["particle_steps_per_s"] / base["particle_steps_per_s"]
             rows.append(r)
-            suffix = "_hostsnap" if args.snapshot == "host" else ""
+            suffix = ("_hostsnap" if args.snapshot == "host" else "") + ("_np64" if args.precision == "float64" else "")
             name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}{suffix}.json"
             with open(os.path.join(args.out, name), "w") as fh:
                 json.dump(r, fh, indent=2)

@@ -29,15 +29,22 @@ pair-list rebuilds) and the centre-line point. Fallback, for new contacts whose 
 warm starts: a homotopy that morphs both bodies from their volume-equivalent spheres (solved in closed form) to
 their real shapes in ``stages`` steps, Newton at each. A pair that still fails is flagged, counted, and uses its
 best iterate; outputs are never NaN (a non-finite iterate is replaced by the centre-line point).
-"""
 
-from __future__ import annotations
+Precision: the solve runs in float32 (default) or float64 (``make_narrowphase_kernel(..., precision=...)``), from
+one source (``superquadric.py`` explains how). The kernel's arrays are float32 either way: in float64 the inputs
+of a pair (positions, unit quaternions, renormalised in float64, semi-axes, exponents, equivalent radii, warm
+starts) are widened once after the float32 bounding-sphere and box tests, and the outputs rounded once at the
+end. The settings (``tol``, ``tol_stall``) are the same for both; only the allowances for the round-off of the
+objective (``_RESOLUTION``, about 8 ulp of ``f``) follow the precision.
+
+(No ``from __future__ import annotations``: see ``superquadric.py``.)
+"""
 
 from dataclasses import dataclass
 
 import warp as wp
 from sqwarp.kernels.broadphase import obb_overlap
-from sqwarp.kernels.superquadric import mean_curvature, shape_funcs
+from sqwarp.kernels.superquadric import Types, precision_types, shape_funcs
 
 STATUS_NONE = 0
 STATUS_CONTACT = 1
@@ -68,39 +75,73 @@ class NarrowphaseSettings:
     """Newton iterations per intermediate homotopy stage (the final stage gets ``max_iter``)."""
 
 
-@wp.func
-def _tangent_basis(nu: wp.vec3):
-    e = wp.vec3(0.0, 0.0, 1.0)
-    if wp.abs(nu[2]) > 0.8:
-        e = wp.vec3(1.0, 0.0, 0.0)
-    t1 = wp.normalize(wp.cross(nu, e))
-    t2 = wp.cross(nu, t1)
-    return t1, t2
+# Round-off allowance of one evaluation of the objective f = N_B, relative to |f| (about 8 ulp): the Armijo test
+# accepts steps within it, and the stall tests treat decreases below it as no decrease.
+_RESOLUTION = {"float32": 1.0e-6, "float64": 2.0e-15}
 
 
-@wp.func
-def _finite3(v: wp.vec3) -> int:
-    s = v[0] + v[1] + v[2]
-    if wp.isfinite(s):
-        return 1
-    return 0
+@dataclass(frozen=True)
+class _Helpers:
+    tangent_basis: object
+    finite3: object
+    lerp_shape: object
+
+
+_HELPERS: dict[str, _Helpers] = {}
+
+
+def _helpers(T: Types) -> _Helpers:
+    """Small device functions of one precision (cached)."""
+    if T.name in _HELPERS:
+        return _HELPERS[T.name]
+    scalar, vec2, vec3 = T.scalar, T.vec2, T.vec3
+
+    @wp.func
+    def _tangent_basis(nu: vec3):
+        e = vec3(scalar(0.0), scalar(0.0), scalar(1.0))
+        if wp.abs(nu[2]) > scalar(0.8):
+            e = vec3(scalar(1.0), scalar(0.0), scalar(0.0))
+        t1 = wp.normalize(wp.cross(nu, e))
+        t2 = wp.cross(nu, t1)
+        return t1, t2
+
+    @wp.func
+    def _finite3(v: vec3) -> int:
+        s = v[0] + v[1] + v[2]
+        if wp.isfinite(s):
+            return 1
+        return 0
+
+    @wp.func
+    def _lerp_shape(abc: vec3, mn: vec2, r: scalar, s: scalar):
+        two = vec2(scalar(2.0), scalar(2.0))
+        return vec3(r, r, r) + (abc - vec3(r, r, r)) * s, two + (mn - two) * s
+
+    h = _Helpers(_tangent_basis, _finite3, _lerp_shape)
+    _HELPERS[T.name] = h
+    return h
 
 
 def _make_solver(fa, fb):
-    """Newton-on-the-surface solver for one pair of function sets (A's and B's exponent classes)."""
+    """Newton-on-the-surface solver for one pair of function sets (A's and B's exponent classes, one precision)."""
+    T = fa.types
+    scalar, vec3, vec2, mat33 = T.scalar, T.vec3, T.vec2, T.mat33
+    h = _helpers(T)
+    _tangent_basis, _finite3 = h.tangent_basis, h.finite3
+    RES = _RESOLUTION[T.name]
 
     @wp.func
     def solve(
-        y0: wp.vec3,
-        abcA: wp.vec3,
-        mnA: wp.vec2,
-        abcB: wp.vec3,
-        mnB: wp.vec2,
-        M: wp.mat33,
-        t: wp.vec3,
+        y0: vec3,
+        abcA: vec3,
+        mnA: vec2,
+        abcB: vec3,
+        mnB: vec2,
+        M: mat33,
+        t: vec3,
         max_iter: int,
-        tol: float,
-        tol_stall: float,
+        tol: scalar,
+        tol_stall: scalar,
     ):
         """Minimise f(y) = N_B(M y + t) over N_A(y) = 1 (A's body frame). Returns (y, converged, iterations,
         f(y))."""
@@ -108,7 +149,7 @@ def _make_solver(fa, fb):
         y = y0 / fa.gauge(y0, abcA, mnA)
         fy = fb.gauge(M * y + t, abcB, mnB)
         amin = wp.min(abcA[0], wp.min(abcA[1], abcA[2]))
-        trust = 0.5 * amin
+        trust = scalar(0.5) * amin
         conv = int(0)
         it = int(0)
         done = int(0)
@@ -124,7 +165,7 @@ def _make_solver(fa, fb):
             r2 = wp.dot(t2, gf)
             rn = wp.sqrt(r1 * r1 + r2 * r2)
             gfn = wp.length(gf)
-            if rn <= tol * gfn and wp.dot(gf, gA) < 0.0:
+            if rn <= tol * gfn and wp.dot(gf, gA) < scalar(0.0):
                 conv = 1
                 done = 1
             elif it >= max_iter:
@@ -139,10 +180,10 @@ def _make_solver(fa, fb):
                 # descent direction (Levenberg-style), also where the problem is locally non-convex
                 tr = h11 + h22
                 det = h11 * h22 - h12 * h12
-                disc = wp.sqrt(wp.max(0.25 * tr * tr - det, 0.0))
-                lmin = 0.5 * tr - disc
-                floor = 1.0e-3 * (wp.abs(h11) + wp.abs(h22)) + 1.0e-6 * gfn / amin
-                mu = float(0.0)
+                disc = wp.sqrt(wp.max(scalar(0.25) * tr * tr - det, scalar(0.0)))
+                lmin = scalar(0.5) * tr - disc
+                floor = scalar(1.0e-3) * (wp.abs(h11) + wp.abs(h22)) + scalar(1.0e-6) * gfn / amin
+                mu = scalar(0.0)
                 if lmin < floor:
                     mu = floor - lmin
                 a11 = h11 + mu
@@ -155,42 +196,42 @@ def _make_solver(fa, fb):
                     s1 = s1 * trust / sn
                     s2 = s2 * trust / sn
                 slope = r1 * s1 + r2 * s2
-                alpha = float(1.0)
+                alpha = scalar(1.0)
                 accepted = int(0)
                 k = int(0)
                 yt = y
                 ft = fy
-                # Armijo backtracking on f itself; the 8 eps |f| allowance absorbs float32 noise in f near the
-                # optimum, where the predicted decrease falls below the resolution of f
+                # Armijo backtracking on f itself; the RES |f| allowance (about 8 eps |f|) absorbs round-off noise
+                # in f near the optimum, where the predicted decrease falls below the resolution of f
                 while k < 12 and accepted == 0:
                     yt = y + (t1 * s1 + t2 * s2) * alpha
                     yt = yt / fa.gauge(yt, abcA, mnA)
                     ft = fb.gauge(M * yt + t, abcB, mnB)
-                    if ft <= fy + 1.0e-4 * alpha * slope + 1.0e-6 * wp.abs(fy):
+                    if ft <= fy + scalar(1.0e-4) * alpha * slope + wp.static(scalar(RES)) * wp.abs(fy):
                         accepted = 1
                     else:
-                        alpha = alpha * 0.5
+                        alpha = alpha * scalar(0.5)
                     k = k + 1
                 if accepted == 1 and _finite3(yt) == 1:
-                    # stagnation at float32 resolution on a flat objective (face-face contacts of blocky bodies):
-                    # two accepted steps in a row that change f by less than 1e-6 |f| with the gradients within
-                    # 0.6 degrees of alignment are as converged as float32 allows
-                    if fy - ft <= 1.0e-6 * wp.abs(fy) and rn <= 1.0e-2 * gfn:
+                    # stagnation at the resolution of f on a flat objective (face-face contacts of blocky bodies):
+                    # two accepted steps in a row that change f by less than RES |f| with the gradients within
+                    # 0.6 degrees of alignment are as converged as the precision allows
+                    if fy - ft <= wp.static(scalar(RES)) * wp.abs(fy) and rn <= scalar(1.0e-2) * gfn:
                         flat = flat + 1
                     else:
                         flat = 0
                     y = yt
                     fy = ft
                     it = it + 1
-                    if flat >= 2 and wp.dot(gf, gA) < 0.0:
+                    if flat >= 2 and wp.dot(gf, gA) < scalar(0.0):
                         conv = 1
                         done = 1
                 else:
                     # no decrease found: accept a nearly stationary point, or one where the quadratic model's
-                    # whole predicted decrease (-slope/2 for the Newton step) is below the float32 resolution of
-                    # f (about 8 eps |f|): no better point is distinguishable (flat faces of blocky bodies)
-                    if wp.dot(gf, gA) < 0.0:
-                        if rn <= tol_stall * gfn or 0.5 * wp.abs(slope) <= 1.0e-6 * wp.abs(fy):
+                    # whole predicted decrease (-slope/2 for the Newton step) is below the resolution of f
+                    # (RES |f|): no better point is distinguishable (flat faces of blocky bodies)
+                    if wp.dot(gf, gA) < scalar(0.0):
+                        if rn <= tol_stall * gfn or scalar(0.5) * wp.abs(slope) <= wp.static(scalar(RES)) * wp.abs(fy):
                             conv = 1
                     done = 1
         return y, conv, it, fy
@@ -198,12 +239,11 @@ def _make_solver(fa, fb):
     return solve
 
 
-@wp.func
-def _lerp_shape(abc: wp.vec3, mn: wp.vec2, r: float, s: float):
-    return wp.vec3(r, r, r) + (abc - wp.vec3(r, r, r)) * s, wp.vec2(2.0, 2.0) + (mn - wp.vec2(2.0, 2.0)) * s
-
-
 def _make_deepest(spec, general, settings: NarrowphaseSettings):
+    T = spec.types
+    scalar, vec3, vec2, mat33 = T.scalar, T.vec3, T.vec2, T.mat33
+    h = _helpers(T)
+    _finite3, _lerp_shape = h.finite3, h.lerp_shape
     solve_spec = _make_solver(spec, spec)
     solve_gen = _make_solver(general, general)
     MAX_IT = int(settings.max_iter)
@@ -214,28 +254,31 @@ def _make_deepest(spec, general, settings: NarrowphaseSettings):
 
     @wp.func
     def deepest(
-        yw: wp.vec3,
+        yw: vec3,
         wflag: int,
-        abcA: wp.vec3,
-        mnA: wp.vec2,
-        rA: float,
-        abcB: wp.vec3,
-        mnB: wp.vec2,
-        rB: float,
-        M: wp.mat33,
-        t: wp.vec3,
+        abcA: vec3,
+        mnA: vec2,
+        rA: scalar,
+        abcB: vec3,
+        mnB: vec2,
+        rB: scalar,
+        M: mat33,
+        t: vec3,
     ):
         """Deepest point of A in B in A's body frame. Returns (y, converged, iterations, N_B(y), fallback)."""
         c = -(wp.transpose(M) * t)  # B's centre in A's body frame
-        if wp.length(c) < 1.0e-6 * rA:
-            c = wp.vec3(0.0, 0.0, rA)  # coincident centres: any direction (the pair is flagged if it fails)
+        if wp.length(c) < scalar(1.0e-6) * rA:
+            # coincident centres: any direction (the pair is flagged if it fails)
+            c = vec3(scalar(0.0), scalar(0.0), rA)
         y0 = c / spec.gauge(c, abcA, mnA)
         if wflag != 0:
             # warm start if it is deeper than the centre-line point (MFiX keeps the better of the two guesses)
             yw1 = yw / spec.gauge(yw, abcA, mnA)
             if spec.gauge(M * yw1 + t, abcB, mnB) < spec.gauge(M * y0 + t, abcB, mnB):
                 y0 = yw1
-        y, conv, it, fy = solve_spec(y0, abcA, mnA, abcB, mnB, M, t, MAX_IT, TOL, TOL_STALL)
+        y, conv, it, fy = solve_spec(
+            y0, abcA, mnA, abcB, mnB, M, t, MAX_IT, wp.static(scalar(TOL)), wp.static(scalar(TOL_STALL))
+        )
         fb = int(0)
         if conv == 0:
             # homotopy from the volume-equivalent spheres, whose deepest point is on the centre line
@@ -243,13 +286,17 @@ def _make_deepest(spec, general, settings: NarrowphaseSettings):
             yh = wp.normalize(c) * rA
             k = int(0)
             while k < STAGES:  # a dynamic loop: unrolling would inline the solver once per stage
-                s = float(k + 1) / float(STAGES)
+                # the stage count as a codegen constant: in Warp 1.19, float64(<int closure constant>) inside this loop
+                # retyped the constant, and the comparison with STAGES - 1 below failed to compile
+                s = scalar(k + 1) / wp.static(scalar(STAGES))
                 abcA_k, mnA_k = _lerp_shape(abcA, mnA, rA, s)
                 abcB_k, mnB_k = _lerp_shape(abcB, mnB, rB, s)
                 nit = STAGE_IT
                 if k == STAGES - 1:
                     nit = MAX_IT
-                yh, ck, itk, fk = solve_gen(yh, abcA_k, mnA_k, abcB_k, mnB_k, M, t, nit, TOL, TOL_STALL)
+                yh, ck, itk, fk = solve_gen(
+                    yh, abcA_k, mnA_k, abcB_k, mnB_k, M, t, nit, wp.static(scalar(TOL)), wp.static(scalar(TOL_STALL))
+                )
                 it = it + itk
                 conv = ck
                 k = k + 1
@@ -269,16 +316,22 @@ def _make_deepest(spec, general, settings: NarrowphaseSettings):
 _KERNELS: dict = {}
 
 
-def make_narrowphase_kernel(exponents: tuple[float, float] | None, settings: NarrowphaseSettings | None = None):
-    """Kernel for one exponent class (``None``: mixed exponents read per particle). Cached per (class,
-    settings)."""
+def make_narrowphase_kernel(
+    exponents: tuple[float, float] | None, settings: NarrowphaseSettings | None = None, precision: str = "float32"
+):
+    """Kernel for one exponent class (``None``: mixed exponents read per particle), solving in ``precision``
+    (``"float32"`` or ``"float64"``; the arrays are float32 either way). Cached per (class, settings,
+    precision)."""
     settings = settings or NarrowphaseSettings()
-    key = (exponents, settings)
+    T = precision_types(precision)
+    key = (exponents, settings, precision)
     if key in _KERNELS:
         return _KERNELS[key]
-    spec = shape_funcs(exponents)
-    general = shape_funcs(None)
+    spec = shape_funcs(exponents, precision)
+    general = shape_funcs(None, precision)
     deepest = _make_deepest(spec, general, settings)
+    scalar, vec2, vec3, quat = T.scalar, T.vec2, T.vec3, T.quat
+    WIDE = precision != "float32"
 
     @wp.kernel(enable_backward=False)
     def narrowphase(
@@ -323,57 +376,69 @@ def make_narrowphase_kernel(exponents: tuple[float, float] | None, settings: Nar
         abcB = semi_axes[j]
         if obb_overlap(xa, qa, abcA, xb, qb, abcB) == 0:
             return
-        mnA = exponents_[i]
-        mnB = exponents_[j]
-        RA = wp.quat_to_matrix(qa)
-        RB = wp.quat_to_matrix(qb)
+        # the solve's precision: the conversions below are identities in float32, widenings in float64
+        qA = quat(qa)
+        qB = quat(qb)
+        if wp.static(WIDE):
+            # a float32 unit quaternion is unit only to ~1e-7, and quat_to_matrix assumes |q| = 1
+            qA = wp.normalize(qA)
+            qB = wp.normalize(qB)
+        XA = vec3(xa)
+        XB = vec3(xb)
+        D = XB - XA
+        sA = vec3(abcA)
+        sB = vec3(abcB)
+        eA = vec2(exponents_[i])
+        eB = vec2(exponents_[j])
+        rA = scalar(equivalent_radius[i])
+        rB = scalar(equivalent_radius[j])
+        RA = wp.quat_to_matrix(qA)
+        RB = wp.quat_to_matrix(qB)
         # A's body frame -> B's body frame: z = M y + t
         M = wp.transpose(RB) * RA
-        t = -(wp.transpose(RB) * d)
+        t = -(wp.transpose(RB) * D)
         wf = warm_flag[p]
-        ya, ca, ita, fa_, fba = deepest(
-            warm_a[p], wf, abcA, mnA, equivalent_radius[i], abcB, mnB, equivalent_radius[j], M, t
-        )
+        ya, ca, ita, fa_, fba = deepest(vec3(warm_a[p]), wf, sA, eA, rA, sB, eB, rB, M, t)
         # B's body frame -> A's body frame
         M2 = wp.transpose(M)
-        t2 = wp.transpose(RA) * d
-        yb, cb, itb, fb_, fbb = deepest(
-            warm_b[p], wf, abcB, mnB, equivalent_radius[j], abcA, mnA, equivalent_radius[i], M2, t2
-        )
-        warm_a[p] = ya
-        warm_b[p] = yb
+        t2 = wp.transpose(RA) * D
+        yb, cb, itb, fb_, fbb = deepest(vec3(warm_b[p]), wf, sB, eB, rB, sA, eA, rA, M2, t2)
+        warm_a[p] = wp.vec3(ya)
+        warm_b[p] = wp.vec3(yb)
         conv = ca * cb
         warm_flag[p] = conv
-        NA, gA, HA = spec.gauge_hess(ya, abcA, mnA)
-        NB, gB, HB = spec.gauge_hess(yb, abcB, mnB)
+        NA, gA, HA = spec.gauge_hess(ya, sA, eA)
+        NB, gB, HB = spec.gauge_hess(yb, sB, eB)
         na = RA * wp.normalize(gA)
         nb = RB * wp.normalize(gB)
         n = wp.normalize(na - nb)
-        pa = xa + RA * ya
-        pb = xb + RB * yb
+        pa = XA + RA * ya
+        pb = XB + RB * yb
         delta = wp.dot(pa - pb, n)
         fl = int(0)
         if fba + fbb > 0:
             fl = FLAG_FALLBACK
             wp.atomic_add(stats, STAT_FALLBACKS, 1)
-        touching = fa_ < 1.0 and delta > 0.0
+        touching = fa_ < scalar(1.0) and delta > scalar(0.0)
         if conv == 0 and touching:
             # a failure matters only where the result is used as a contact; an unconverged solve of a separated
             # pair is continued from its warm start next step
             fl = fl | FLAG_FAILED
             wp.atomic_add(stats, STAT_FAILURES, 1)
         info[p] = fl | ((ita + itb) << INFO_ITER_SHIFT)
-        normal[p] = n
-        point_a[p] = pa
-        point_b[p] = pb
-        ka = wp.abs(mean_curvature(gA, HA))
-        kb = wp.abs(mean_curvature(gB, HB))
-        radii[p] = wp.vec2(1.0 / wp.max(ka, 1.0e-30), 1.0 / wp.max(kb, 1.0e-30))
+        # outputs: rounded to float32 once (identities in float32)
+        normal[p] = wp.vec3(n)
+        point_a[p] = wp.vec3(pa)
+        point_b[p] = wp.vec3(pb)
+        ka = wp.abs(spec.mean_curvature(gA, HA))
+        kb = wp.abs(spec.mean_curvature(gB, HB))
+        tiny = scalar(1.0e-30)
+        radii[p] = wp.vec2(float(scalar(1.0) / wp.max(ka, tiny)), float(scalar(1.0) / wp.max(kb, tiny)))
         if touching:
             status[p] = STATUS_CONTACT
-            overlap[p] = delta
+            overlap[p] = float(delta)
         else:
-            overlap[p] = wp.min(delta, 0.0)
+            overlap[p] = float(wp.min(delta, scalar(0.0)))
 
     _KERNELS[key] = narrowphase
     return narrowphase

@@ -15,9 +15,17 @@ Every function takes ``(p, abc, mn)`` so that call sites do not depend on specia
 returns the set for one exponent class: the general one reads ``mn`` at run time; specialised ones
 (``m == n``, integer exponents, the ellipsoid ``m == n == 2``) are fixed at code-generation time through the
 closure constants and ignore ``mn``.
-"""
 
-from __future__ import annotations
+Precision: every function exists in float32 (the default; the arrays of the simulation are float32) and in
+float64 (``precision="float64"``), generated from one source. The factories bind the scalar, vector and matrix
+types of the precision as closure constants and every literal is written ``scalar(...)``: Warp's Python float
+literals are float32 and mixing float32 with float64 is a type error. In float32 the constructors are identities,
+so the float32 code computes exactly what a plain-literal version does.
+
+(No ``from __future__ import annotations`` here: Warp resolves the argument annotations of a ``wp.func`` against
+its globals and closure variables, and with postponed evaluation a closure type used only in annotations is not
+a closure variable.)
+"""
 
 from dataclasses import dataclass
 from typing import Any
@@ -27,25 +35,67 @@ import warp as wp
 # Smallest value of the power sums; keeps 1/u and u^(k<0) finite at the axis points of the surface.
 _TINY = 1.0e-30
 
-
-@wp.func
-def mean_curvature(g: wp.vec3, H: wp.mat33) -> float:
-    """Mean curvature of the level set through a point, from gradient ``g`` and Hessian ``H`` of any implicit
-    function that increases outward: ``K = (g^T H g - |g|^2 tr H) / (2 |g|^3)`` [1/m]. Negative for a convex
-    surface (a sphere of radius r gives ``-1/r``); the contact law uses ``|K|``."""
-    g2 = wp.dot(g, g)
-    gn = wp.sqrt(g2)
-    tr = H[0, 0] + H[1, 1] + H[2, 2]
-    return (wp.dot(g, H * g) - g2 * tr) / (2.0 * g2 * gn + 1.0e-30)
+PRECISIONS = ("float32", "float64")
+"""Precisions the device code is generated in."""
 
 
-def _make_pow(p: float | None):
+@dataclass(frozen=True)
+class Types:
+    """The Warp scalar, vector, matrix and quaternion types of one precision (closure constants of the generated
+    device code)."""
+
+    name: str
+    scalar: Any
+    vec2: Any
+    vec3: Any
+    mat33: Any
+    quat: Any
+
+
+_TYPES = {
+    "float32": Types("float32", wp.float32, wp.vec2, wp.vec3, wp.mat33, wp.quat),
+    "float64": Types("float64", wp.float64, wp.vec2d, wp.vec3d, wp.mat33d, wp.quatd),
+}
+
+
+def precision_types(precision: str) -> Types:
+    """The :class:`Types` of ``precision`` (``"float32"`` or ``"float64"``); ``ValueError`` otherwise."""
+    if precision not in _TYPES:
+        raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {precision!r}")
+    return _TYPES[precision]
+
+
+def _make_mean_curvature(T: Types):
+    scalar, vec3, mat33 = T.scalar, T.vec3, T.mat33
+
+    @wp.func
+    def mean_curvature(g: vec3, H: mat33) -> scalar:
+        """Mean curvature of the level set through a point, from gradient ``g`` and Hessian ``H`` of any implicit
+        function that increases outward: ``K = (g^T H g - |g|^2 tr H) / (2 |g|^3)`` [1/m]. Negative for a convex
+        surface (a sphere of radius r gives ``-1/r``); the contact law uses ``|K|``."""
+        g2 = wp.dot(g, g)
+        gn = wp.sqrt(g2)
+        tr = H[0, 0] + H[1, 1] + H[2, 2]
+        return (wp.dot(g, H * g) - g2 * tr) / (scalar(2.0) * g2 * gn + scalar(1.0e-30))
+
+    return mean_curvature
+
+
+_MEAN_CURVATURE = {p: _make_mean_curvature(_TYPES[p]) for p in PRECISIONS}
+
+mean_curvature = _MEAN_CURVATURE["float32"]
+"""``mean_curvature(g: vec3, H: mat33) -> float`` in float32 (its docstring says what it computes);
+``shape_funcs(..., precision).mean_curvature`` is the one of any precision."""
+
+
+def _make_pow(p: float | None, T: Types):
     """``x -> x^p`` for ``x >= 0``: repeated products for small integer ``p`` (fixed at codegen), ``wp.pow``
     otherwise. ``p is None`` means the exponent is the run-time second argument."""
+    scalar = T.scalar
     if p is None:
 
         @wp.func
-        def powr(x: float, e: float) -> float:
+        def powr(x: scalar, e: scalar) -> scalar:
             return wp.pow(x, e)
 
         return powr
@@ -54,13 +104,13 @@ def _make_pow(p: float | None):
         if k == 0:
 
             @wp.func
-            def pow0(x: float, e: float) -> float:
-                return 1.0
+            def pow0(x: scalar, e: scalar) -> scalar:
+                return scalar(1.0)
 
             return pow0
 
         @wp.func
-        def powi(x: float, e: float) -> float:
+        def powi(x: scalar, e: scalar) -> scalar:
             r = x
             for _i in range(wp.static(k - 1)):
                 r = r * x
@@ -70,47 +120,50 @@ def _make_pow(p: float | None):
     pc = float(p)
 
     @wp.func
-    def powc(x: float, e: float) -> float:
-        return wp.pow(x, wp.static(pc))
+    def powc(x: scalar, e: scalar) -> scalar:
+        return wp.pow(x, wp.static(scalar(pc)))
 
     return powc
 
 
-def _make_root(n: float | None):
+def _make_root(n: float | None, T: Types):
     """``S -> S^(1/n)``: sqrt for n = 2, sqrt(sqrt) for n = 4, ``wp.pow`` otherwise."""
+    scalar = T.scalar
     if n is not None and abs(n - 2.0) < 1e-12:
 
         @wp.func
-        def root2(s: float, n_: float) -> float:
+        def root2(s: scalar, n_: scalar) -> scalar:
             return wp.sqrt(s)
 
         return root2
     if n is not None and abs(n - 4.0) < 1e-12:
 
         @wp.func
-        def root4(s: float, n_: float) -> float:
+        def root4(s: scalar, n_: scalar) -> scalar:
             return wp.sqrt(wp.sqrt(s))
 
         return root4
     if n is None:
 
         @wp.func
-        def rootr(s: float, n_: float) -> float:
-            return wp.pow(s, 1.0 / n_)
+        def rootr(s: scalar, n_: scalar) -> scalar:
+            return wp.pow(s, scalar(1.0) / n_)
 
         return rootr
     inv = 1.0 / float(n)
 
     @wp.func
-    def rootc(s: float, n_: float) -> float:
-        return wp.pow(s, wp.static(inv))
+    def rootc(s: scalar, n_: scalar) -> scalar:
+        return wp.pow(s, wp.static(scalar(inv)))
 
     return rootc
 
 
 @dataclass(frozen=True)
 class ShapeFuncs:
-    """Device functions for one exponent class. ``key`` names the class (for logs and benchmarks)."""
+    """Device functions for one exponent class and precision. ``key`` names the class (for logs and
+    benchmarks); ``types`` holds the precision's Warp types, in which every function takes and returns its
+    values."""
 
     key: str
     shape_F: Any
@@ -118,43 +171,48 @@ class ShapeFuncs:
     gauge_grad: Any
     gauge_hess: Any
     support: Any
+    mean_curvature: Any
+    types: Types
 
 
 _CACHE: dict[tuple, ShapeFuncs] = {}
 
 
-def shape_funcs(exponents: tuple[float, float] | None = None) -> ShapeFuncs:
+def shape_funcs(exponents: tuple[float, float] | None = None, precision: str = "float32") -> ShapeFuncs:
     """Return the device functions for superquadrics with exponents ``(m, n)`` fixed at codegen time, or, with
-    ``None``, for exponents read per particle at run time. Results are cached, so kernels built from the same
-    class share one set of functions (one compile)."""
+    ``None``, for exponents read per particle at run time, in ``precision`` (``"float32"``, the default, or
+    ``"float64"``). Results are cached, so kernels built from the same class share one set of functions (one
+    compile)."""
+    T = precision_types(precision)
     key = None if exponents is None else (float(exponents[0]), float(exponents[1]))
-    if key in _CACHE:
-        return _CACHE[key]
+    if (key, precision) in _CACHE:
+        return _CACHE[key, precision]
     if key is None:
-        funcs = _build(None, None, equal=False, name="general")
+        funcs = _build(None, None, equal=False, name="general", types=T)
     else:
         m, n = key
         if m < 2.0 or n < 2.0:
             raise ValueError(f"superquadric exponents must be >= 2, got m={m}, n={n}")
         eq = abs(m - n) < 1e-12
         name = f"m{m:g}_n{n:g}"
-        funcs = _build(m, n, equal=eq, name=name)
-    _CACHE[key] = funcs
+        funcs = _build(m, n, equal=eq, name=name, types=T)
+    _CACHE[key, precision] = funcs
     return funcs
 
 
-def _build(m: float | None, n: float | None, equal: bool, name: str) -> ShapeFuncs:
+def _build(m: float | None, n: float | None, equal: bool, name: str, types: Types) -> ShapeFuncs:
     # Powers needed: X^m, X^(m-1), X^(m-2) (and the same for n), the root S^(1/n), and for the support
     # function the dual exponents m' = m/(m-1), n' = n/(n-1).
-    pm2 = _make_pow(None if m is None else m - 2.0)
-    pn2 = _make_pow(None if n is None else n - 2.0)
-    root = _make_root(n)
+    scalar, vec2, vec3, mat33 = types.scalar, types.vec2, types.vec3, types.mat33
+    pm2 = _make_pow(None if m is None else m - 2.0, types)
+    pn2 = _make_pow(None if n is None else n - 2.0, types)
+    root = _make_root(n, types)
     mq = None if m is None else m / (m - 1.0)
     nq = None if n is None else n / (n - 1.0)
-    pmq1 = _make_pow(None if mq is None else mq - 1.0)
-    pnq1 = _make_pow(None if nq is None else nq - 1.0)
-    pmq = _make_pow(mq)
-    pnq = _make_pow(nq)
+    pmq1 = _make_pow(None if mq is None else mq - 1.0, types)
+    pnq1 = _make_pow(None if nq is None else nq - 1.0, types)
+    pmq = _make_pow(mq, types)
+    pnq = _make_pow(nq, types)
     ellipsoid = equal and m is not None and abs(m - 2.0) < 1e-12
     general = m is None
     EQUAL = bool(equal)
@@ -162,7 +220,7 @@ def _build(m: float | None, n: float | None, equal: bool, name: str) -> ShapeFun
     GENERAL = bool(general)
 
     @wp.func
-    def _powsum(p: wp.vec3, abc: wp.vec3, mn: wp.vec2):
+    def _powsum(p: vec3, abc: vec3, mn: vec2):
         # X, Y, Z, their (m-2)/(n-2) powers, u = X^m + Y^m, w = u^(n/m), S = w + Z^n
         X = wp.abs(p[0]) / abc[0]
         Y = wp.abs(p[1]) / abc[1]
@@ -171,31 +229,31 @@ def _build(m: float | None, n: float | None, equal: bool, name: str) -> ShapeFun
         ne = mn[1]
         if wp.static(GENERAL):
             # run-time class: m == n is not known, use the nested form throughout
-            Xm2 = pm2(X, me - 2.0)
-            Ym2 = pm2(Y, me - 2.0)
-            Zn2 = pn2(Z, ne - 2.0)
-            u = wp.max(Xm2 * X * X + Ym2 * Y * Y, _TINY)
+            Xm2 = pm2(X, me - scalar(2.0))
+            Ym2 = pm2(Y, me - scalar(2.0))
+            Zn2 = pn2(Z, ne - scalar(2.0))
+            u = wp.max(Xm2 * X * X + Ym2 * Y * Y, scalar(_TINY))
             w = wp.pow(u, ne / me)
         else:
             Xm2 = pm2(X, me)
             Ym2 = pm2(Y, me)
             Zn2 = pn2(Z, ne)
-            u = wp.max(Xm2 * X * X + Ym2 * Y * Y, _TINY)
+            u = wp.max(Xm2 * X * X + Ym2 * Y * Y, scalar(_TINY))
             if wp.static(EQUAL):
                 w = u
             else:
-                w = wp.pow(u, wp.static(1.0 if n is None or m is None else n / m))
-        S = wp.max(w + Zn2 * Z * Z, _TINY)
+                w = wp.pow(u, wp.static(scalar(1.0 if n is None or m is None else n / m)))
+        S = wp.max(w + Zn2 * Z * Z, scalar(_TINY))
         return X, Y, Z, Xm2, Ym2, Zn2, u, w, S
 
     @wp.func
-    def shape_F(p: wp.vec3, abc: wp.vec3, mn: wp.vec2) -> float:
+    def shape_F(p: vec3, abc: vec3, mn: vec2) -> scalar:
         """Inside-outside function F = S - 1 (negative inside, zero on the surface)."""
         X, Y, Z, Xm2, Ym2, Zn2, u, w, S = _powsum(p, abc, mn)
-        return S - 1.0
+        return S - scalar(1.0)
 
     @wp.func
-    def gauge(p: wp.vec3, abc: wp.vec3, mn: wp.vec2) -> float:
+    def gauge(p: vec3, abc: vec3, mn: vec2) -> scalar:
         """Gauge N = S^(1/n): N < 1 inside, N = 1 on the surface, N(t p) = t N(p) for t > 0."""
         if wp.static(ELLIPSOID):
             q = wp.cw_div(p, abc)
@@ -204,13 +262,13 @@ def _build(m: float | None, n: float | None, equal: bool, name: str) -> ShapeFun
         return root(S, mn[1])
 
     @wp.func
-    def _grad_S(p: wp.vec3, abc: wp.vec3, mn: wp.vec2):
+    def _grad_S(p: vec3, abc: vec3, mn: vec2):
         X, Y, Z, Xm2, Ym2, Zn2, u, w, S = _powsum(p, abc, mn)
         me = mn[0]
         ne = mn[1]
         if wp.static(not GENERAL):
-            me = wp.static(0.0 if m is None else m)
-            ne = wp.static(0.0 if n is None else n)
+            me = wp.static(scalar(0.0 if m is None else m))
+            ne = wp.static(scalar(0.0 if n is None else n))
         sx = wp.sign(p[0])
         sy = wp.sign(p[1])
         sz = wp.sign(p[2])
@@ -218,14 +276,14 @@ def _build(m: float | None, n: float | None, equal: bool, name: str) -> ShapeFun
         gx = ne * wu * Xm2 * X * sx / abc[0]
         gy = ne * wu * Ym2 * Y * sy / abc[1]
         gz = ne * Zn2 * Z * sz / abc[2]
-        return wp.vec3(gx, gy, gz), X, Y, Z, Xm2, Ym2, Zn2, u, w, S, me, ne
+        return vec3(gx, gy, gz), X, Y, Z, Xm2, Ym2, Zn2, u, w, S, me, ne
 
     @wp.func
-    def gauge_grad(p: wp.vec3, abc: wp.vec3, mn: wp.vec2):
+    def gauge_grad(p: vec3, abc: vec3, mn: vec2):
         """Gauge N and its gradient (body frame) [1/m]."""
         if wp.static(ELLIPSOID):
             q = wp.cw_div(p, abc)
-            Nn = wp.max(wp.length(q), _TINY)
+            Nn = wp.max(wp.length(q), scalar(_TINY))
             g = wp.cw_div(q, abc) / Nn
             return Nn, g
         gS, X, Y, Z, Xm2, Ym2, Zn2, u, w, S, me, ne = _grad_S(p, abc, mn)
@@ -233,22 +291,23 @@ def _build(m: float | None, n: float | None, equal: bool, name: str) -> ShapeFun
         return Nn, gS * (Nn / (ne * S))
 
     @wp.func
-    def gauge_hess(p: wp.vec3, abc: wp.vec3, mn: wp.vec2):
+    def gauge_hess(p: vec3, abc: vec3, mn: vec2):
         """Gauge N, gradient [1/m] and Hessian [1/m^2] (body frame)."""
         if wp.static(ELLIPSOID):
             q = wp.cw_div(p, abc)
-            Nn = wp.max(wp.length(q), _TINY)
+            Nn = wp.max(wp.length(q), scalar(_TINY))
             g = wp.cw_div(q, abc) / Nn
-            D = wp.mat33(
-                1.0 / (abc[0] * abc[0]),
-                0.0,
-                0.0,
-                0.0,
-                1.0 / (abc[1] * abc[1]),
-                0.0,
-                0.0,
-                0.0,
-                1.0 / (abc[2] * abc[2]),
+            z0 = scalar(0.0)
+            D = mat33(
+                scalar(1.0) / (abc[0] * abc[0]),
+                z0,
+                z0,
+                z0,
+                scalar(1.0) / (abc[1] * abc[1]),
+                z0,
+                z0,
+                z0,
+                scalar(1.0) / (abc[2] * abc[2]),
             )
             Hh = (D - wp.outer(g, g)) / Nn
             return Nn, g, Hh
@@ -260,59 +319,67 @@ def _build(m: float | None, n: float | None, equal: bool, name: str) -> ShapeFun
         # clamped at _TINY: 1e45 for n/m = 1/2), and inf * 0 gave a NaN Hessian on the axis.
         xu = (Xm2 * X) / u
         yu = (Ym2 * Y) / u
-        hxx = ne * ((ne - me) * wu * xu * (Xm2 * X) + (me - 1.0) * wu * Xm2) / (abc[0] * abc[0])
-        hyy = ne * ((ne - me) * wu * yu * (Ym2 * Y) + (me - 1.0) * wu * Ym2) / (abc[1] * abc[1])
-        hzz = ne * (ne - 1.0) * Zn2 / (abc[2] * abc[2])
-        hxy = float(0.0)
+        hxx = ne * ((ne - me) * wu * xu * (Xm2 * X) + (me - scalar(1.0)) * wu * Xm2) / (abc[0] * abc[0])
+        hyy = ne * ((ne - me) * wu * yu * (Ym2 * Y) + (me - scalar(1.0)) * wu * Ym2) / (abc[1] * abc[1])
+        hzz = ne * (ne - scalar(1.0)) * Zn2 / (abc[2] * abc[2])
+        hxy = scalar(0.0)
         if wp.static(not EQUAL):
             hxy = ne * (ne - me) * wu * xu * (Ym2 * Y) * wp.sign(p[0]) * wp.sign(p[1]) / (abc[0] * abc[1])
-        HS = wp.mat33(hxx, hxy, 0.0, hxy, hyy, 0.0, 0.0, 0.0, hzz)
+        z0 = scalar(0.0)
+        HS = mat33(hxx, hxy, z0, hxy, hyy, z0, z0, z0, hzz)
         Nn = root(S, mn[1])
         # N = S^(1/n): grad N = N/(n S) grad S;  H_N = N/(n S) [H_S + (1/n - 1) grad S grad S^T / S]
         f = Nn / (ne * S)
         g = gS * f
-        Hh = (HS + wp.outer(gS, gS) * ((1.0 / ne - 1.0) / S)) * f
+        Hh = (HS + wp.outer(gS, gS) * ((scalar(1.0) / ne - scalar(1.0)) / S)) * f
         return Nn, g, Hh
 
     @wp.func
-    def support(d: wp.vec3, abc: wp.vec3, mn: wp.vec2) -> wp.vec3:
+    def support(d: vec3, abc: vec3, mn: vec2) -> vec3:
         """Surface point maximising d . x (body frame, |d| = 1) [m]: the gradient of the dual gauge
         h(d) = ((|a d_x|^m' + |b d_y|^m')^(n'/m') + |c d_z|^n')^(1/n'), m' = m/(m-1), n' = n/(n-1)."""
         if wp.static(ELLIPSOID):
             e = wp.cw_mul(abc, d)
-            h = wp.max(wp.length(e), _TINY)
+            h = wp.max(wp.length(e), scalar(_TINY))
             return wp.cw_mul(abc, e) / h
         P = wp.abs(abc[0] * d[0])
         Q = wp.abs(abc[1] * d[1])
         R = wp.abs(abc[2] * d[2])
         me = mn[0]
         ne = mn[1]
-        mq_ = me / (me - 1.0)
-        nq_ = ne / (ne - 1.0)
-        Pq1 = pmq1(P, mq_ - 1.0)
-        Qq1 = pmq1(Q, mq_ - 1.0)
-        Rq1 = pnq1(R, nq_ - 1.0)
-        v = wp.max(pmq(P, mq_) + pmq(Q, mq_), _TINY)
+        mq_ = me / (me - scalar(1.0))
+        nq_ = ne / (ne - scalar(1.0))
+        Pq1 = pmq1(P, mq_ - scalar(1.0))
+        Qq1 = pmq1(Q, mq_ - scalar(1.0))
+        Rq1 = pnq1(R, nq_ - scalar(1.0))
+        v = wp.max(pmq(P, mq_) + pmq(Q, mq_), scalar(_TINY))
         if wp.static(GENERAL):
             vv = wp.pow(v, nq_ / mq_)
         elif wp.static(EQUAL):
             vv = v
         else:
-            vv = wp.pow(v, wp.static(1.0 if mq is None or nq is None else nq / mq))
-        T = wp.max(vv + pnq(R, nq_), _TINY)
+            vv = wp.pow(v, wp.static(scalar(1.0 if mq is None or nq is None else nq / mq)))
+        T = wp.max(vv + pnq(R, nq_), scalar(_TINY))
         # h = T^(1/n'); dh/dd_x = T^(1/n' - 1) v^(n'/m' - 1) P^(m'-1) a sign(d_x)
         if wp.static(GENERAL):
-            hT = wp.pow(T, 1.0 / nq_ - 1.0)
+            hT = wp.pow(T, scalar(1.0) / nq_ - scalar(1.0))
         else:
-            hT = wp.pow(T, wp.static(0.0 if nq is None else 1.0 / nq - 1.0))
+            hT = wp.pow(T, wp.static(scalar(0.0 if nq is None else 1.0 / nq - 1.0)))
         vr = vv / v
         x = hT * vr * Pq1 * abc[0] * wp.sign(d[0])
         y = hT * vr * Qq1 * abc[1] * wp.sign(d[1])
         z = hT * Rq1 * abc[2] * wp.sign(d[2])
-        return wp.vec3(x, y, z)
+        return vec3(x, y, z)
 
     return ShapeFuncs(
-        key=name, shape_F=shape_F, gauge=gauge, gauge_grad=gauge_grad, gauge_hess=gauge_hess, support=support
+        key=name,
+        shape_F=shape_F,
+        gauge=gauge,
+        gauge_grad=gauge_grad,
+        gauge_hess=gauge_hess,
+        support=support,
+        mean_curvature=_MEAN_CURVATURE[types.name],
+        types=types,
     )
 
 
@@ -329,7 +396,15 @@ def exponent_class(exponents) -> tuple[float, float] | None:
     return None
 
 
-__all__ = ["ShapeFuncs", "shape_funcs", "mean_curvature", "exponent_class"]
+__all__ = [
+    "PRECISIONS",
+    "ShapeFuncs",
+    "Types",
+    "shape_funcs",
+    "mean_curvature",
+    "precision_types",
+    "exponent_class",
+]
 
 
 # ------------------------------------------------------------------------------------------------------------

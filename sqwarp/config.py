@@ -211,6 +211,11 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
         "skin_factor": (_range(0.01, 2.0), 0.2, "pair-list skin / largest bounding radius"),
         "check_interval": (_int(1), 100, "steps per block between host checks (and per CUDA graph)"),
         "deterministic": (_bool, False, "bitwise repeatable GPU runs (Warp's deterministic atomics; slower)"),
+        "narrowphase_precision": (
+            _str("float32", "float64"),
+            "float32",
+            "arithmetic of the narrow-phase solve (state and contact arrays stay float32)",
+        ),
     },
 }
 PARTICLE_KEYS = {"position", "quaternion", "velocity", "angular_velocity", "shape"}
@@ -529,6 +534,36 @@ def _check_particles_geometry(cfg: Config) -> None:
         )
 
 
+# ------------------------------------------------------------------------------------------------ schema docs
+_DOC_DEFAULTS = {"material.wall_youngs_modulus": "(the particles')"}
+"""Defaults shown in words in the docs (where the schema's default is a placeholder such as None)."""
+
+
+def schema_markdown() -> str:
+    """The key tables of ``docs/config.md`` (one per section: key, default, meaning), generated from
+    :data:`SCHEMA`; :func:`write_schema_docs` rewrites them in place
+    (``python -c "from sqwarp.config import write_schema_docs; write_schema_docs('docs/config.md')"``)."""
+    out: list[str] = []
+    for sec, keys in SCHEMA.items():
+        out += [f"## [{sec}]", "", "| key | default | meaning |", "|---|---|---|"]
+        for k, (_check, default, doc) in keys.items():
+            name = f"{sec}.{k}"
+            shown = _DOC_DEFAULTS.get(name, f'"{default}"' if isinstance(default, str) else str(default))
+            out.append(f"| `{name}` | {shown} | {doc} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def write_schema_docs(path: str | Path) -> None:
+    """Replace the key tables of the markdown file ``path`` (from ``## [run]`` to the ``## [[particles]]``
+    section) by :func:`schema_markdown`."""
+    p = Path(path)
+    text = p.read_text()
+    first = f"## [{next(iter(SCHEMA))}]"
+    i0, i1 = text.index(first), text.index("## [[particles]]")
+    p.write_text(text[:i0] + schema_markdown() + "\n" + text[i1:])
+
+
 # ------------------------------------------------------------------------------------------------ TOML writer
 def dumps_toml(d: Mapping[str, Any]) -> str:
     """Minimal TOML writer for the resolved config (tables of scalars and lists, arrays of tables)."""
@@ -560,4 +595,14 @@ def dumps_toml(d: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["Config", "ConfigError", "ParticleSpec", "SCHEMA", "load_config", "validate", "dumps_toml"]
+__all__ = [
+    "Config",
+    "ConfigError",
+    "ParticleSpec",
+    "SCHEMA",
+    "load_config",
+    "validate",
+    "dumps_toml",
+    "schema_markdown",
+    "write_schema_docs",
+]

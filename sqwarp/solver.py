@@ -36,6 +36,7 @@ from sqwarp.kernels.contact_force import (
 )
 from sqwarp.kernels.integrate import integrate_particles
 from sqwarp.kernels.narrowphase import NarrowphaseSettings, launch_narrowphase, make_narrowphase_kernel
+from sqwarp.kernels.superquadric import PRECISIONS
 from sqwarp.kernels.walls import WallArrays, launch_move_walls, launch_wall_forces, make_wall_kernel
 from sqwarp.model import Model
 from sqwarp.state import State
@@ -85,6 +86,8 @@ class Solver:
         skin: pair-list skin [m]; default 0.2 x the largest bounding radius.
         capacity: pair-list capacity; default: 1.5 x the pairs of the first build (grows on demand).
         settings: narrow-phase iteration settings.
+        precision: arithmetic of the narrow-phase solve, ``"float32"`` (default) or ``"float64"`` (the state and
+            contact arrays stay float32; a float64 solve widens each pair's inputs and rounds its outputs once).
         check_interval: steps per block between host checks (and per captured CUDA graph).
         use_graph: capture blocks as CUDA graphs (CUDA devices only; default True there).
         snapshot: where the block-start copies for a rollback live: ``"device"`` (default) or ``"host"``
@@ -108,11 +111,15 @@ class Solver:
         use_graph: bool | None = None,
         deterministic: bool = False,
         snapshot: str = "device",
+        precision: str = "float32",
     ) -> None:
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive finite time step [s], got {dt}")
         if snapshot not in ("device", "host"):
             raise ValueError(f"snapshot must be 'device' or 'host', got {snapshot!r}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {precision!r}")
+        self.precision = precision
         self.snapshot = snapshot
         self.model = model
         self.dt = float(dt)
@@ -136,7 +143,7 @@ class Solver:
             for mod in (cf, ig):
                 wp.set_module_options({"deterministic": wp.DeterministicMode.RUN_TO_RUN}, module=mod)
         self.deterministic = bool(deterministic)
-        self._narrow = make_narrowphase_kernel(model.exponent_class, self.settings)
+        self._narrow = make_narrowphase_kernel(model.exponent_class, self.settings, precision)
         self._wall_kernel = make_wall_kernel(model.exponent_class)
         self._bad = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._graph = None

@@ -66,6 +66,12 @@ BAD = [
     ("column too tall", _set(_demo(), "column.height", 0.5), "column.height"),
     ("run kind", _set(_demo(), "run.kind", "tube2"), "run.kind"),
     ("check interval 0", _set(_demo(), "solver.check_interval", 0), "solver.check_interval"),
+    (
+        "narrow-phase precision",
+        _set(_demo(), "solver.narrowphase_precision", "float16"),
+        "solver.narrowphase_precision",
+    ),
+    ("narrow-phase precision type", _set(_demo(), "solver.narrowphase_precision", 64), "solver.narrowphase_precision"),
     ("render time negative", _set(_demo(), "output.render_times", [-0.1]), "output.render_times[0]"),
     ("clamp order", _set(_demo(), "material.curvature_radius_min", 20.0), "material.curvature_radius_min"),
     (
@@ -158,10 +164,36 @@ def test_resolved_config_round_trip():
 
 
 def test_docs_list_every_key():
-    """docs/config.md documents every key of the schema (the table is generated from SCHEMA)."""
-    from sqwarp.config import SCHEMA
+    """docs/config.md documents every key of the schema: its key tables are exactly the ones generated from
+    SCHEMA (regenerate with ``sqwarp.config.write_schema_docs("docs/config.md")``)."""
+    from sqwarp.config import SCHEMA, schema_markdown
 
     text = (CONFIG_DIR.parent / "docs" / "config.md").read_text()
     for sec, keys in SCHEMA.items():
         for k in keys:
             assert f"`{sec}.{k}`" in text, f"{sec}.{k}"
+    assert schema_markdown() in text, "docs/config.md is out of date: run sqwarp.config.write_schema_docs"
+
+
+def test_narrowphase_precision_reaches_solver():
+    """``solver.narrowphase_precision`` (default float32) is the precision of the Solver that ``build_system``
+    makes; its allowed values are the device code's ``PRECISIONS``; the Solver rejects any other value."""
+    import numpy as np
+    from sqwarp.kernels.superquadric import PRECISIONS
+
+    from sqwarp.config import SCHEMA, column_shape
+    from sqwarp.scene.column import build_system, material_from_config
+    from sqwarp.solver import Solver
+
+    for value in PRECISIONS:
+        SCHEMA["solver"]["narrowphase_precision"][0]("solver.narrowphase_precision", value)
+    assert load_config(demo_config_text()).sections["solver"]["narrowphase_precision"] == "float32"
+    cfg = load_config(_set(_demo(), "solver.narrowphase_precision", "float64"))
+    s = column_shape(cfg)
+    x = np.array([[0.02, 0.02, 0.02], [0.04, 0.02, 0.02]])
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (2, 1))
+    z = np.zeros((2, 3))
+    model, _, solver = build_system(cfg, [s, s], x, q, z, z, "cpu", material=material_from_config(cfg))
+    assert solver.precision == "float64"
+    with pytest.raises(ValueError, match="precision"):
+        Solver(model, 1e-6, precision="float16")

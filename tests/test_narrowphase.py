@@ -2,17 +2,27 @@
 """Narrow phase (deepest-point Newton with warm start and homotopy fallback) against an independent float64
 oracle (``narrowphase_reference.py``: dense surface sampling, a pattern search and a polish by quadratic fits
 to objective values; no analytic derivatives and no Lagrange system) on random overlapping pose pairs of every
-shape class of the study."""
+shape class of the study, with the solve in float32 (default) and, on a subset, in float64.
+
+The oracle is evaluated on the inputs as the kernel sees them (positions, unit quaternions and semi-axes rounded
+to float32, as ``State`` and ``Model`` store them), so the errors measured are the narrow phase's own."""
 
 from __future__ import annotations
 
+import functools
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import warp as wp
 from narrowphase_reference import contact_geometry, random_overlapping_pairs
-from sqwarp.kernels.narrowphase import FLAG_FALLBACK, launch_narrowphase, make_narrowphase_kernel
+from sqwarp.kernels.narrowphase import (
+    FLAG_FALLBACK,
+    NarrowphaseSettings,
+    launch_narrowphase,
+    make_narrowphase_kernel,
+)
+from sqwarp.kernels.superquadric import PRECISIONS
 
 from sqwarp.contact_data import ContactData
 from sqwarp.model import Model
@@ -20,10 +30,39 @@ from sqwarp.shapes import Superquadric
 from sqwarp.state import State
 
 CLASSES = [(A, B) for A in (1.0 / 3.0, 1.0, 3.0) for B in (2.0, 3.0, 5.0, 8.0)]
+# the float64 solve on the ellipsoid, a superball and the prolate ellipsoid (each class compiles its own kernel)
+CLASSES_F64 = [(1.0, 2.0), (1.0, 5.0), (3.0, 2.0)]
 PAIRS_PER_CLASS = 1000
 
 
-def _run(shape_a: Superquadric, shape_b: Superquadric, xa, qa, xb, qb, device, contacts=None, exps=None):
+def _class_id(A: float, B: float) -> str:
+    return f"A{A:.3g}-B{B:g}"
+
+
+CASES = [pytest.param(A, B, "float32", id=f"{_class_id(A, B)}-float32") for A, B in CLASSES] + [
+    pytest.param(A, B, "float64", id=f"{_class_id(A, B)}-float64") for A, B in CLASSES_F64
+]
+
+
+def r32(v) -> np.ndarray:
+    """``v`` rounded to float32, as float64."""
+    return np.asarray(v, np.float64).astype(np.float32).astype(np.float64)
+
+
+def as_stored(xa, qa, xb, qb, *abc):
+    """The inputs rounded as the kernel sees them (float32 positions, normalised float32 quaternions, float32
+    semi-axes ``abc``), in float64: what the oracle must be evaluated on to measure the narrow phase's own
+    error."""
+
+    def q32(q):
+        q = np.asarray(q, np.float64)
+        return r32(q / np.linalg.norm(q, axis=-1, keepdims=True))
+
+    return (r32(xa), q32(qa), r32(xb), q32(qb), *(r32(v) for v in abc))
+
+
+def setup_pairs(shape_a: Superquadric, shape_b: Superquadric, xa, qa, xb, qb, device):
+    """Model, state and pair list of K pairs (A_k, B_k) = (particle k, particle K + k)."""
     K = len(xa)
     model = Model.from_shapes([shape_a] * K + [shape_b] * K, device=device)
     st = State(2 * K, device)
@@ -34,62 +73,128 @@ def _run(shape_a: Superquadric, shape_b: Superquadric, xa, qa, xb, qb, device, c
         pair_count=wp.array([K], dtype=wp.int32, device=device),
         capacity=K,
     )
-    c = contacts or ContactData(K, device)
-    kernel = make_narrowphase_kernel(model.exponent_class if exps is None else exps)
+    return model, st, pairs
+
+
+def _run(
+    shape_a: Superquadric,
+    shape_b: Superquadric,
+    xa,
+    qa,
+    xb,
+    qb,
+    device,
+    contacts=None,
+    exps=None,
+    precision="float32",
+    settings=None,
+):
+    model, st, pairs = setup_pairs(shape_a, shape_b, xa, qa, xb, qb, device)
+    c = contacts or ContactData(len(xa), device)
+    kernel = make_narrowphase_kernel(model.exponent_class if exps is None else exps, settings, precision)
     launch_narrowphase(kernel, model, st, pairs, c)
     return c
 
 
-def _errors(c: ContactData, ref: dict, amin: float):
-    ov = c.overlap.numpy().astype(np.float64)
-    nr = c.normal.numpy().astype(np.float64)
-    d_ov = np.abs(ov - ref["overlap"])
-    ok_ov = (d_ov < 1e-2 * np.abs(ref["overlap"])) | (d_ov < 1e-3 * amin)
-    cosang = np.clip(np.sum(nr * ref["normal"], axis=1), -1.0, 1.0)
-    ang = np.degrees(np.arccos(cosang))
-    return ok_ov, ang, d_ov
-
-
-@pytest.mark.parametrize("A,B", CLASSES, ids=[f"A{A:.3g}-B{B:g}" for A, B in CLASSES])
-def test_narrowphase_against_oracle(device, A, B):
-    """1,000 random overlapping pose pairs (overlap 0.5-15 % of the smallest semi-axis, random orientations) per
-    class A in {1/3, 1, 3} x B in {2, 3, 5, 8}: overlap within 1 % of the oracle's or 1e-3 of the smallest
-    semi-axis, normal within 1 degree, no failure after the fallback (the issue's < 1e-4 of pairs is < 0.1 pair
-    per class). The oracle is float64 and converged to ~1e-9; the device code is float32, whose round-off on
-    the overlap (~1e-6 a) is far inside these bounds. Run twice: cold (centre-line start and homotopy) and warm
-    (the stored solution of a slightly moved pose: the same check after a small rigid motion)."""
+@functools.cache
+def oracle_case(A: float, B: float, K: int = PAIRS_PER_CLASS):
+    """The random pairs of one class (seeded by the class) and the oracle's geometry on them, cold and after a
+    small rigid motion of B (shared by the float32 and float64 tests): ``(shape, (xa, qa, xb, qb), ref, xb2,
+    ref2)`` with the poses as stored in float32."""
     rng = np.random.default_rng(int(100 * A + B))
     s = Superquadric.from_aspect(A, B, 1.0)
     abc, mn = np.array([s.a, s.b, s.c]), np.array([s.m, s.n])
-    xa, qa, xb, qb = random_overlapping_pairs(rng, PAIRS_PER_CLASS, abc, mn, abc, mn)
-    ref = contact_geometry(xa, qa, abc, mn, xb, qb, abc, mn)
+    xa, qa, xb, qb = random_overlapping_pairs(rng, K, abc, mn, abc, mn)
     amin = min(s.a, s.b, s.c)
+    xb2 = xb + rng.normal(scale=2e-3 * amin, size=xb.shape)
+    xa, qa, xb, qb, abc = as_stored(xa, qa, xb, qb, abc)
+    xb2 = r32(xb2)
+    ref = contact_geometry(xa, qa, abc, mn, xb, qb, abc, mn)
+    ref2 = contact_geometry(xa, qa, abc, mn, xb2, qb, abc, mn)
+    return s, (xa, qa, xb, qb), ref, xb2, ref2
+
+
+def normal_angle_deg(n: np.ndarray, n_ref: np.ndarray) -> np.ndarray:
+    """Angle [deg] between the rows of ``n`` and ``n_ref`` (atan2 of |cross| and dot: accurate for small angles,
+    where arccos of the dot loses half the digits)."""
+    n = np.asarray(n, np.float64)
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(n, n_ref), axis=1), np.sum(n * n_ref, axis=1)))
+
+
+# Tolerances per precision: overlap within rel of the oracle's overlap or abs of the smallest semi-axis, normal
+# within deg degrees. float32: the issue's bounds (1 %, 1e-3 a, 1 degree), far outside float32 round-off (~1e-6 a
+# on the overlap). float64: 100x tighter; at the default stopping tolerance (tol = 2e-5 on the sine of the
+# gradients' angle), which bounds its worst case rather than round-off, the float64 solve's worst on the three
+# classes is 6e-7 a, 8e-6 relative and 6e-4 degrees, cold and warm (bench/precision.py): 12-16x inside.
+TOLERANCES = {"float32": (1e-2, 1e-3, 1.0), "float64": (1e-4, 1e-5, 1e-2)}
+
+
+def _errors(c: ContactData, ref: dict, amin: float, precision: str = "float32"):
+    rel, ab, _deg = TOLERANCES[precision]
+    ov = c.overlap.numpy().astype(np.float64)
+    d_ov = np.abs(ov - ref["overlap"])
+    ok_ov = (d_ov < rel * np.abs(ref["overlap"])) | (d_ov < ab * amin)
+    ang = normal_angle_deg(c.normal.numpy(), ref["normal"])
+    return ok_ov, ang, d_ov
+
+
+@pytest.mark.parametrize("A,B,precision", CASES)
+def test_narrowphase_against_oracle(device, A, B, precision):
+    """1,000 random overlapping pose pairs (overlap 0.5-15 % of the smallest semi-axis, random orientations) per
+    class A in {1/3, 1, 3} x B in {2, 3, 5, 8} (float64: A1-B2, A1-B5, A3-B2), against the float64 oracle
+    (converged to ~1e-9, evaluated on the float32-rounded inputs). float32: overlap within 1 % of the oracle's
+    or 1e-3 of the smallest semi-axis, normal within 1 degree; float64: 1e-4, 1e-5 a and 0.01 degree
+    (``TOLERANCES``: the stopping tolerance, not the round-off, bounds the float64 error). No failure after the
+    fallback (the issue's < 1e-4 of pairs is < 0.1 pair per class). Run twice: cold (centre-line start and
+    homotopy) and warm (the stored solution of a slightly moved pose: the same check after a small rigid
+    motion)."""
+    s, (xa, qa, xb, qb), ref, xb2, ref2 = oracle_case(A, B)
+    amin = min(s.a, s.b, s.c)
+    max_deg = TOLERANCES[precision][2]
     assert np.all(ref["in_contact"])
-    c = _run(s, s, xa, qa, xb, qb, device)
-    ok_ov, ang, d_ov = _errors(c, ref, amin)
+    c = _run(s, s, xa, qa, xb, qb, device, precision=precision)
+    ok_ov, ang, d_ov = _errors(c, ref, amin, precision)
     stats = c.stats.numpy()
     assert stats[0] == 0, f"{stats[0]} failures after fallback"
     assert ok_ov.all(), f"overlap errors: worst {d_ov.max():.3e} (n bad {np.sum(~ok_ov)})"
-    assert ang.max() < 1.0, f"normal error {ang.max():.3f} deg"
+    assert ang.max() < max_deg, f"normal error {ang.max():.3g} deg"
     assert np.all(c.status.numpy() == 1)
 
     # warm start: move B by a small rigid motion (as between two steps), reuse the stored points
-    xb2 = xb + rng.normal(scale=2e-3 * amin, size=xb.shape)
-    ref2 = contact_geometry(xa, qa, abc, mn, xb2, qb, abc, mn)
     keep = ref2["in_contact"]
-    c2 = _run(s, s, xa, qa, xb2, qb, device, contacts=c)
-    ok2, ang2, _ = _errors(c2, ref2, amin)
+    c2 = _run(s, s, xa, qa, xb2, qb, device, contacts=c, precision=precision)
+    ok2, ang2, _ = _errors(c2, ref2, amin, precision)
     assert c2.stats.numpy()[0] == 0
-    assert ok2[keep].all() and ang2[keep].max() < 1.0
+    assert ok2[keep].all() and ang2[keep].max() < max_deg
     # a warm start needs few iterations (quadratic convergence from a nearby point)
     it = c2.iterations_numpy()[keep]
     assert np.mean(it) < 6.0
 
 
-def test_sphere_limit_exact(device):
-    """Sphere pairs (A = 1, B = 2, different radii): overlap r_a + r_b - |d| and normal d/|d| exactly, to 1e-6
-    relative to the radius (float32 round-off of positions of order 1 is 6e-8; the solve is exact for spheres,
-    the centre-line start is already the solution)."""
+def test_float64_tight_tolerance(device):
+    """The float64 solve is float64 throughout: with a tight stopping tolerance (tol = 1e-10) it approaches the
+    oracle (A1-B5, the pairs above) to the rounding of its float32 outputs. Measured (bench/precision.py, CPU):
+    overlap error 1.2e-9 a_min median, 3.1e-8 worst, normal 2.7e-6 degrees worst; the float32 solve with the same
+    settings stalls at 7.8e-8 a_min median, 4.4e-7 worst and 1.8e-5 degrees, as would a float64 solve with a
+    float32 intermediate. Bounds: 1e-8 a_min median, 1.5e-7 worst, 1e-5 degrees, between the two."""
+    s, (xa, qa, xb, qb), ref, _, _ = oracle_case(1.0, 5.0)
+    amin = min(s.a, s.b, s.c)
+    settings = NarrowphaseSettings(tol=1.0e-10, tol_stall=1.0e-7)
+    c = _run(s, s, xa, qa, xb, qb, device, precision="float64", settings=settings)
+    d_ov = np.abs(c.overlap.numpy() - ref["overlap"]) / amin
+    ang = normal_angle_deg(c.normal.numpy(), ref["normal"])
+    assert c.stats.numpy()[0] == 0
+    assert np.median(d_ov) < 1e-8 and d_ov.max() < 1.5e-7, f"overlap error {np.median(d_ov):.3g}, {d_ov.max():.3g}"
+    assert ang.max() < 1e-5, f"normal error {ang.max():.3g} deg"
+
+
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_sphere_limit_exact(device, precision):
+    """Sphere pairs (A = 1, B = 2, different radii): overlap r_a + r_b - |d|, normal d/|d| and point r_a d/|d|
+    exactly (the solve is exact for spheres, the centre-line start is already the solution), evaluated in float64
+    on the stored float32 inputs. float32: to 1e-6 relative to the radius (round-off of values of order 1 is
+    6e-8 per operation); float64: to 1e-7, the rounding of the outputs to float32 (half an ulp at 1 is 6e-8)."""
+    tol = {"float32": 1e-6, "float64": 1e-7}[precision]
     rng = np.random.default_rng(7)
     K = 500
     ra, rb = 1.0, 0.6
@@ -98,24 +203,31 @@ def test_sphere_limit_exact(device):
     dist = (ra + rb) - rng.uniform(1e-3, 0.3, K)
     q = rng.normal(size=(2 * K, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
+    xb = u * dist[:, None]
     c = _run(
         Superquadric(ra, ra, ra, 2, 2),
         Superquadric(rb, rb, rb, 2, 2),
         np.zeros((K, 3)),
         q[:K],
-        u * dist[:, None],
+        xb,
         q[K:],
         device,
         exps=(2.0, 2.0),
+        precision=precision,
     )
-    assert np.abs(c.overlap.numpy() - (ra + rb - dist)).max() < 1e-6 * ra
-    assert np.abs(c.normal.numpy() - u).max() < 1e-6
+    d32 = xb.astype(np.float32).astype(np.float64)  # B's centre as stored (A's is 0)
+    dist32 = np.linalg.norm(d32, axis=1)
+    u32 = d32 / dist32[:, None]
+    rb32 = float(np.float32(rb))
+    assert np.abs(c.overlap.numpy() - (ra + rb32 - dist32)).max() < tol * ra
+    assert np.abs(c.normal.numpy() - u32).max() < tol
     pa = c.point_a.numpy()
-    assert np.abs(pa - u * ra).max() < 1e-6 * ra
+    assert np.abs(pa - u32 * ra).max() < tol * ra
     assert np.all((c.flags_numpy() & FLAG_FALLBACK) == 0)
 
 
-def test_mixed_exponent_class(device):
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_mixed_exponent_class(device, precision):
     """Mixed shapes in one model use the run-time (general) exponent class: an A = 3, B = 2 ellipsoid against an
     A = 1, B = 5 superball, against the same float64 oracle and tolerances as above."""
     rng = np.random.default_rng(11)
@@ -124,14 +236,16 @@ def test_mixed_exponent_class(device):
     abca, mna = np.array([sa.a, sa.b, sa.c]), np.array([sa.m, sa.n])
     abcb, mnb = np.array([sb.a, sb.b, sb.c]), np.array([sb.m, sb.n])
     xa, qa, xb, qb = random_overlapping_pairs(rng, 300, abca, mna, abcb, mnb)
+    xa, qa, xb, qb, abca, abcb = as_stored(xa, qa, xb, qb, abca, abcb)
     ref = contact_geometry(xa, qa, abca, mna, xb, qb, abcb, mnb)
-    c = _run(sa, sb, xa, qa, xb, qb, device)
-    ok_ov, ang, d_ov = _errors(c, ref, min(sa.a, sb.a, sa.c, sb.c))
+    c = _run(sa, sb, xa, qa, xb, qb, device, precision=precision)
+    ok_ov, ang, d_ov = _errors(c, ref, min(sa.a, sb.a, sa.c, sb.c), precision)
     assert c.stats.numpy()[0] == 0
-    assert ok_ov.all() and ang.max() < 1.0
+    assert ok_ov.all() and ang.max() < TOLERANCES[precision][2]
 
 
-def test_never_nan_on_degenerate_input(device):
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_never_nan_on_degenerate_input(device, precision):
     """Coincident centres and exactly face-to-face blocky pairs are degenerate for the Newton solve (no
     centre-line direction, a flat objective); outputs must stay finite and failures be counted, never NaN."""
     s = Superquadric.from_aspect(1.0, 8.0, 1.0)
@@ -139,6 +253,6 @@ def test_never_nan_on_degenerate_input(device):
     q = np.tile([0.0, 0.0, 0.0, 1.0], (K, 1))
     xa = np.zeros((K, 3))
     xb = np.array([[0.0, 0.0, 0.0], [2 * s.a * 0.95, 0, 0], [0, 2 * s.a * 0.99, 0], [0, 0, 1e-6]])
-    c = _run(s, s, xa, q, xb, q, device)
+    c = _run(s, s, xa, q, xb, q, device, precision=precision)
     for name in ("overlap", "normal", "point_a", "point_b", "radii"):
         assert np.all(np.isfinite(c.__getattribute__(name).numpy())), name

@@ -166,6 +166,7 @@ def build_system(
         check_interval=sol["check_interval"],
         deterministic=sol["deterministic"],
         capacity=capacity,
+        precision=sol["narrowphase_precision"],
     )
     return model, state, solver
 
