@@ -45,6 +45,7 @@ def build_case(
     seed: int = 0,
     snapshot: str = "device",
     precision: str = "float32",
+    fused: bool = True,
 ):
     """A model, state and solver for ``n`` particles on a lattice in a box (floor + 4 side walls)."""
     from sqwarp.model import Material, Model
@@ -76,19 +77,26 @@ def build_case(
     model = Model.from_shapes([shape] * n, material=mat, device=device, walls=box_walls(lo, hi))
     state = State(n, device)
     state.set_from_numpy(x, q)
-    solver = Solver(model, 1.0e-5, check_interval=100, snapshot=snapshot, precision=precision)
+    solver = Solver(model, 1.0e-5, check_interval=100, snapshot=snapshot, precision=precision, fused=fused)
     return model, state, solver
 
 
 def run_case(
-    tag: str, n: int, device: str, steps: int, settle_steps: int, snapshot: str = "device", precision: str = "float32"
+    tag: str,
+    n: int,
+    device: str,
+    steps: int,
+    settle_steps: int,
+    snapshot: str = "device",
+    precision: str = "float32",
+    fused: bool = True,
 ) -> dict:
     A, B = parse_shape(tag)
     dev = wp.get_device(device)
     gc.collect()
     wp.synchronize_device(device)
     mem0 = int(wp.get_mempool_used_mem_current(dev)) if dev.is_cuda and wp.is_mempool_enabled(dev) else None
-    model, state, solver = build_case(A, B, n, device, snapshot=snapshot, precision=precision)
+    model, state, solver = build_case(A, B, n, device, snapshot=snapshot, precision=precision, fused=fused)
     t0 = time.perf_counter()
     solver.simulate(state, settle_steps)  # settling (includes compilation and the first graph capture)
     wp.synchronize_device(device)
@@ -104,7 +112,9 @@ def run_case(
     status = solver.contacts.status.numpy()
     count = int(min(solver.pairs.pair_count.numpy()[0], solver.pairs.capacity))
     contact = status[:count] == 1
-    iters = solver.contacts.iterations_numpy()[:count]
+    # iterations per pair from the full narrow-phase output (the fused kernel does not store them); evaluated
+    # after the timing and without changing the run
+    iters = solver.contact_geometry(state).iterations_numpy()[:count]
     st1 = solver.contacts.stats.numpy()
     solves = max(1, int(contact.sum()) * steps)
     # device memory held by this case: the mempool's current use after the timed steps minus its use before the
@@ -139,6 +149,7 @@ def run_case(
         "array_bytes_per_particle_by_part": {k: v / n for k, v in parts.items()} if parts else None,
         "graph_capture": bool(solver.use_graph),
         "snapshot": snapshot,
+        "contact_path": "fused" if fused else "two-kernel",
         "pair_list_capacity_per_particle": solver.pairs.capacity / n,
         "host": platform.node(),
     }
@@ -188,6 +199,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--settle-steps", type=int, default=6000)
     ap.add_argument("--snapshot", choices=("device", "host"), default="device", help="rollback copies' location")
+    ap.add_argument("--two-kernel", action="store_true", help="narrow phase and contact law as two kernels")
     ap.add_argument("--precision", choices=("float32", "float64"), default="float32", help="narrow-phase solve")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     ap.add_argument(
@@ -212,12 +224,15 @@ def main() -> None:
             json.dump(base, fh, indent=2)
     for n in args.n:
         for tag in args.shapes:
-            r = run_case(tag, n, args.device, args.steps, args.settle_steps, args.snapshot, args.precision)
+            r = run_case(
+                tag, n, args.device, args.steps, args.settle_steps, args.snapshot, args.precision, not args.two_kernel
+            )
             if base is not None:
                 r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
                 r["ratio_to_example_dem"] = r["particle_steps_per_s"] / base["particle_steps_per_s"]
             rows.append(r)
             suffix = ("_hostsnap" if args.snapshot == "host" else "") + ("_np64" if args.precision == "float64" else "")
+            suffix += "_twokernel" if args.two_kernel else ""
             name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}{suffix}.json"
             with open(os.path.join(args.out, name), "w") as fh:
                 json.dump(r, fh, indent=2)

@@ -157,6 +157,55 @@ def hertz_mindlin(
     return fn, ft, xi, es, diss, elastic
 
 
+@wp.func
+def pair_contact_force(
+    i: int,
+    j: int,
+    n: wp.vec3,
+    delta: float,
+    c: wp.vec3,
+    rr: wp.vec2,
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    w: wp.array(dtype=wp.vec3),
+    mass: wp.array(dtype=float),
+    equivalent_radius: wp.array(dtype=float),
+    law: ContactLaw,
+    dt: float,
+    xi_old: wp.vec3,
+    es_old: float,
+    f: wp.array(dtype=wp.vec3),
+    torque: wp.array(dtype=wp.vec3),
+    dissipated: wp.array(dtype=wp.float64),
+):
+    """Contact law of one touching pair (i, j): normal ``n`` from i to j, overlap ``delta`` [m] > 0, contact point
+    ``c`` [m] (world), curvature radii ``rr`` of i and j [m] (unclamped), tangential history ``xi_old`` [m] and
+    its energy ``es_old`` [J]. Adds the forces and torques on both bodies and the dissipated energy (half to each)
+    with atomics. Returns (F_n [N], xi_new [m], es_new [J])."""
+    ra = c - x[i]
+    rb = c - x[j]
+    vrel = (v[j] + wp.cross(w[j], rb)) - (v[i] + wp.cross(w[i], ra))
+    vn = wp.dot(vrel, n)
+    vt = vrel - n * vn
+    r_star = pair_radius(rr[0], equivalent_radius[i], rr[1], equivalent_radius[j], law)
+    mi = mass[i]
+    mj = mass[j]
+    m_star = mi * mj / (mi + mj)
+    fn, ft, xi, es, diss, el = hertz_mindlin(delta, vn, vt, n, xi_old, es_old, r_star, m_star, dt, law)
+    fb = n * fn + ft  # force on B
+    wp.atomic_add(f, j, fb)
+    wp.atomic_sub(f, i, fb)
+    # rolling resistance on the relative rotation (reduced moment of inertia ~ m* r_v^2 sets the step limit)
+    ri = equivalent_radius[i]
+    mr, dr = rolling_torque(w[j] - w[i], fn, r_star, 0.4 * m_star * ri * ri, dt, law)
+    wp.atomic_add(torque, j, wp.cross(rb, fb) + mr)
+    wp.atomic_sub(torque, i, wp.cross(ra, fb) + mr)
+    half = wp.float64(0.5) * wp.float64(diss + dr)
+    wp.atomic_add(dissipated, i, half)
+    wp.atomic_add(dissipated, j, half)
+    return fn, xi, es
+
+
 @wp.kernel(enable_backward=False)
 def pair_forces(
     pair_i: wp.array(dtype=wp.int32),
@@ -191,36 +240,30 @@ def pair_forces(
         hist_es[p] = 0.0
         normal_force[p] = 0.0
         return
-    i = pair_i[p]
-    j = pair_j[p]
-    n = normal[p]
-    delta = overlap[p]
     c = 0.5 * (point_a[p] + point_b[p])
-    ra = c - x[i]
-    rb = c - x[j]
-    vrel = (v[j] + wp.cross(w[j], rb)) - (v[i] + wp.cross(w[i], ra))
-    vn = wp.dot(vrel, n)
-    vt = vrel - n * vn
-    rr = radii[p]
-    r_star = pair_radius(rr[0], equivalent_radius[i], rr[1], equivalent_radius[j], law)
-    mi = mass[i]
-    mj = mass[j]
-    m_star = mi * mj / (mi + mj)
-    fn, ft, xi, es, diss, el = hertz_mindlin(delta, vn, vt, n, hist_xi[p], hist_es[p], r_star, m_star, dt, law)
+    fn, xi, es = pair_contact_force(
+        pair_i[p],
+        pair_j[p],
+        normal[p],
+        overlap[p],
+        c,
+        radii[p],
+        x,
+        v,
+        w,
+        mass,
+        equivalent_radius,
+        law,
+        dt,
+        hist_xi[p],
+        hist_es[p],
+        f,
+        torque,
+        dissipated,
+    )
     hist_xi[p] = xi
     hist_es[p] = es
     normal_force[p] = fn
-    fb = n * fn + ft  # force on B
-    wp.atomic_add(f, j, fb)
-    wp.atomic_sub(f, i, fb)
-    # rolling resistance on the relative rotation (reduced moment of inertia ~ m* r_v^2 sets the step limit)
-    ri = equivalent_radius[i]
-    mr, dr = rolling_torque(w[j] - w[i], fn, r_star, 0.4 * m_star * ri * ri, dt, law)
-    wp.atomic_add(torque, j, wp.cross(rb, fb) + mr)
-    wp.atomic_sub(torque, i, wp.cross(ra, fb) + mr)
-    half = wp.float64(0.5) * wp.float64(diss + dr)
-    wp.atomic_add(dissipated, i, half)
-    wp.atomic_add(dissipated, j, half)
 
 
 def make_contact_law(

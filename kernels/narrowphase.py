@@ -313,31 +313,37 @@ def _make_deepest(spec, general, settings: NarrowphaseSettings):
     return deepest
 
 
+_GEOMETRY: dict = {}
 _KERNELS: dict = {}
 
 
-def make_narrowphase_kernel(
+def make_pair_geometry(
     exponents: tuple[float, float] | None, settings: NarrowphaseSettings | None = None, precision: str = "float32"
 ):
-    """Kernel for one exponent class (``None``: mixed exponents read per particle), solving in ``precision``
-    (``"float32"`` or ``"float64"``; the arrays are float32 either way). Cached per (class, settings,
-    precision)."""
+    """Device function ``pair_geometry(p, ...)`` for one exponent class and precision: the contact geometry of
+    pair-list slot ``p`` (bounding-sphere and box filters, both deepest-point solves, normal, overlap, curvature
+    radii), updating the slot's warm start and the failure/fallback counters. Shared by the narrow-phase kernel
+    (which stores every output) and the fused contact kernel (``contact_step.py``, which uses them at once).
+
+    Returns ``(status, normal, overlap, point_a, point_b, radii, info)`` in float32: ``status`` 1 if touching;
+    ``overlap`` the overlap if touching, else ``min(delta, 0)`` (0 for pairs rejected by the filters, whose other
+    outputs are then zero); ``info`` the packed flags and iterations (see ``INFO_ITER_SHIFT``)."""
     settings = settings or NarrowphaseSettings()
-    T = precision_types(precision)
     key = (exponents, settings, precision)
-    if key in _KERNELS:
-        return _KERNELS[key]
+    if key in _GEOMETRY:
+        return _GEOMETRY[key]
+    T = precision_types(precision)
     spec = shape_funcs(exponents, precision)
     general = shape_funcs(None, precision)
     deepest = _make_deepest(spec, general, settings)
     scalar, vec2, vec3, quat = T.scalar, T.vec2, T.vec3, T.quat
     WIDE = precision != "float32"
 
-    @wp.kernel(enable_backward=False)
-    def narrowphase(
+    @wp.func
+    def pair_geometry(
+        p: int,
         pair_i: wp.array(dtype=wp.int32),
         pair_j: wp.array(dtype=wp.int32),
-        pair_count: wp.array(dtype=wp.int32),
         x: wp.array(dtype=wp.vec3),
         q: wp.array(dtype=wp.quat),
         semi_axes: wp.array(dtype=wp.vec3),
@@ -347,35 +353,22 @@ def make_narrowphase_kernel(
         warm_a: wp.array(dtype=wp.vec3),
         warm_b: wp.array(dtype=wp.vec3),
         warm_flag: wp.array(dtype=wp.int32),
-        # outputs
-        status: wp.array(dtype=wp.int32),
-        normal: wp.array(dtype=wp.vec3),
-        overlap: wp.array(dtype=float),
-        point_a: wp.array(dtype=wp.vec3),
-        point_b: wp.array(dtype=wp.vec3),
-        radii: wp.array(dtype=wp.vec2),
-        info: wp.array(dtype=wp.int32),
         stats: wp.array(dtype=wp.int32),
     ):
-        p = wp.tid()
-        if p >= wp.min(pair_count[0], pair_i.shape[0]):
-            return
         i = pair_i[p]
         j = pair_j[p]
         xa = x[i]
         xb = x[j]
         d = xb - xa
-        status[p] = STATUS_NONE
-        overlap[p] = 0.0
-        info[p] = 0
+        zero3 = wp.vec3(0.0)
         if wp.length(d) >= bounding_radius[i] + bounding_radius[j]:
-            return
+            return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
         qa = q[i]
         qb = q[j]
         abcA = semi_axes[i]
         abcB = semi_axes[j]
         if obb_overlap(xa, qa, abcA, xb, qb, abcB) == 0:
-            return
+            return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
         # the solve's precision: the conversions below are identities in float32, widenings in float64
         qA = quat(qa)
         qB = quat(qb)
@@ -425,20 +418,84 @@ def make_narrowphase_kernel(
             # pair is continued from its warm start next step
             fl = fl | FLAG_FAILED
             wp.atomic_add(stats, STAT_FAILURES, 1)
-        info[p] = fl | ((ita + itb) << INFO_ITER_SHIFT)
-        # outputs: rounded to float32 once (identities in float32)
-        normal[p] = wp.vec3(n)
-        point_a[p] = wp.vec3(pa)
-        point_b[p] = wp.vec3(pb)
+        inf = fl | ((ita + itb) << INFO_ITER_SHIFT)
         ka = wp.abs(spec.mean_curvature(gA, HA))
         kb = wp.abs(spec.mean_curvature(gB, HB))
         tiny = scalar(1.0e-30)
-        radii[p] = wp.vec2(float(scalar(1.0) / wp.max(ka, tiny)), float(scalar(1.0) / wp.max(kb, tiny)))
+        rr = wp.vec2(float(scalar(1.0) / wp.max(ka, tiny)), float(scalar(1.0) / wp.max(kb, tiny)))
+        # outputs: rounded to float32 once (identities in float32)
+        st = STATUS_NONE
+        ov = float(wp.min(delta, scalar(0.0)))
         if touching:
-            status[p] = STATUS_CONTACT
-            overlap[p] = float(delta)
-        else:
-            overlap[p] = float(wp.min(delta, scalar(0.0)))
+            st = STATUS_CONTACT
+            ov = float(delta)
+        return st, wp.vec3(n), ov, wp.vec3(pa), wp.vec3(pb), rr, inf
+
+    _GEOMETRY[key] = pair_geometry
+    return pair_geometry
+
+
+def make_narrowphase_kernel(
+    exponents: tuple[float, float] | None, settings: NarrowphaseSettings | None = None, precision: str = "float32"
+):
+    """Kernel for one exponent class (``None``: mixed exponents read per particle), solving in ``precision``
+    (``"float32"`` or ``"float64"``; the arrays are float32 either way), storing every output of
+    :func:`make_pair_geometry`'s function. Cached per (class, settings, precision)."""
+    settings = settings or NarrowphaseSettings()
+    key = (exponents, settings, precision)
+    if key in _KERNELS:
+        return _KERNELS[key]
+    geometry = make_pair_geometry(exponents, settings, precision)
+
+    @wp.kernel(enable_backward=False)
+    def narrowphase(
+        pair_i: wp.array(dtype=wp.int32),
+        pair_j: wp.array(dtype=wp.int32),
+        pair_count: wp.array(dtype=wp.int32),
+        x: wp.array(dtype=wp.vec3),
+        q: wp.array(dtype=wp.quat),
+        semi_axes: wp.array(dtype=wp.vec3),
+        exponents_: wp.array(dtype=wp.vec2),
+        bounding_radius: wp.array(dtype=float),
+        equivalent_radius: wp.array(dtype=float),
+        warm_a: wp.array(dtype=wp.vec3),
+        warm_b: wp.array(dtype=wp.vec3),
+        warm_flag: wp.array(dtype=wp.int32),
+        # outputs
+        status: wp.array(dtype=wp.int32),
+        normal: wp.array(dtype=wp.vec3),
+        overlap: wp.array(dtype=float),
+        point_a: wp.array(dtype=wp.vec3),
+        point_b: wp.array(dtype=wp.vec3),
+        radii: wp.array(dtype=wp.vec2),
+        info: wp.array(dtype=wp.int32),
+        stats: wp.array(dtype=wp.int32),
+    ):
+        p = wp.tid()
+        if p >= wp.min(pair_count[0], pair_i.shape[0]):
+            return
+        st, n, ov, pa, pb, rr, inf = geometry(
+            p,
+            pair_i,
+            pair_j,
+            x,
+            q,
+            semi_axes,
+            exponents_,
+            bounding_radius,
+            equivalent_radius,
+            warm_a,
+            warm_b,
+            warm_flag,
+            stats,
+        )
+        status[p] = st
+        overlap[p] = ov
+        info[p] = inf
+        normal[p] = n
+        point_a[p] = pa
+        point_b[p] = pb
+        radii[p] = rr
 
     _KERNELS[key] = narrowphase
     return narrowphase

@@ -12,7 +12,8 @@ PERSISTENT = ("warm_a", "warm_b", "warm_flag", "hist_xi", "hist_es")
 
 
 class ContactData:
-    """Arrays of length ``capacity`` (one entry per pair-list slot) on one device.
+    """Arrays of length ``capacity`` (one entry per pair-list slot) on one device. With ``geometry=False`` (the
+    solver's fused contact kernel) ``normal``, ``point_a``, ``point_b`` and ``info`` are empty.
 
     Geometry outputs of the narrow phase (valid where ``status == 1``): ``normal`` (vec3, from the pair's first
     particle i to j), ``overlap`` [m], ``point_a``/``point_b`` (the deepest points on i and j, world frame [m]),
@@ -26,21 +27,23 @@ class ContactData:
     ``stats`` (int32, 4): failures after fallback, fallbacks run, (reserved), (reserved), cumulative until reset.
     """
 
-    def __init__(self, capacity: int, device: str) -> None:
+    def __init__(self, capacity: int, device: str, *, geometry: bool = True) -> None:
         self.device = device
         self.capacity = int(capacity)
+        self.geometry = bool(geometry)
         self._alloc(self.capacity)
         self.stats = wp.zeros(4, dtype=wp.int32, device=device)
 
     def _alloc(self, cap: int) -> None:
         d = self.device
+        g = cap if self.geometry else 0  # the fused contact kernel keeps these in registers
         self.status = wp.zeros(cap, dtype=wp.int32, device=d)
-        self.normal = wp.zeros(cap, dtype=wp.vec3, device=d)
+        self.normal = wp.zeros(g, dtype=wp.vec3, device=d)
         self.overlap = wp.zeros(cap, dtype=float, device=d)
-        self.point_a = wp.zeros(cap, dtype=wp.vec3, device=d)
-        self.point_b = wp.zeros(cap, dtype=wp.vec3, device=d)
+        self.point_a = wp.zeros(g, dtype=wp.vec3, device=d)
+        self.point_b = wp.zeros(g, dtype=wp.vec3, device=d)
         self.radii = wp.zeros(cap, dtype=wp.vec2, device=d)
-        self.info = wp.zeros(cap, dtype=wp.int32, device=d)
+        self.info = wp.zeros(g, dtype=wp.int32, device=d)
         self.normal_force = wp.zeros(cap, dtype=float, device=d)
         self.warm_a = wp.zeros(cap, dtype=wp.vec3, device=d)
         self.warm_b = wp.zeros(cap, dtype=wp.vec3, device=d)

@@ -34,6 +34,7 @@ from sqwarp.kernels.contact_force import (
     launch_pair_forces,
     make_contact_law,
 )
+from sqwarp.kernels.contact_step import launch_contact_step, make_contact_kernel
 from sqwarp.kernels.integrate import integrate_particles
 from sqwarp.kernels.narrowphase import NarrowphaseSettings, launch_narrowphase, make_narrowphase_kernel
 from sqwarp.kernels.superquadric import PRECISIONS
@@ -90,6 +91,8 @@ class Solver:
             contact arrays stay float32; a float64 solve widens each pair's inputs and rounds its outputs once).
         check_interval: steps per block between host checks (and per captured CUDA graph).
         use_graph: capture blocks as CUDA graphs (CUDA devices only; default True there).
+        fused: run the narrow phase and the contact law of each pair in one kernel (default; same device
+            functions as the two-kernel path, which stores the full per-pair geometry every step).
         snapshot: where the block-start copies for a rollback live: ``"device"`` (default) or ``"host"``
             (pinned host memory: about 400 bytes per particle less device memory, for the largest systems, at the
             cost of two device-host copies of the persistent arrays per block).
@@ -112,6 +115,7 @@ class Solver:
         deterministic: bool = False,
         snapshot: str = "device",
         precision: str = "float32",
+        fused: bool = True,
     ) -> None:
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive finite time step [s], got {dt}")
@@ -129,8 +133,9 @@ class Solver:
         self.skin = float(skin) if skin is not None else 0.2 * self.r_max
         self._auto_capacity = capacity is None
         cap = int(capacity) if capacity is not None else max(64, 8 * n)
+        self.fused = bool(fused)
         self.pairs = PairList(n, cap, self.skin, self.device)
-        self.contacts = ContactData(cap, self.device)
+        self.contacts = ContactData(cap, self.device, geometry=not self.fused)
         self.walls = WallArrays(model.walls, n, self.device)
         self.settings = settings or NarrowphaseSettings()
         self.check_interval = int(check_interval)
@@ -144,6 +149,7 @@ class Solver:
                 wp.set_module_options({"deterministic": wp.DeterministicMode.RUN_TO_RUN}, module=mod)
         self.deterministic = bool(deterministic)
         self._narrow = make_narrowphase_kernel(model.exponent_class, self.settings, precision)
+        self._contact_kernel = make_contact_kernel(model.exponent_class, self.settings, precision) if fused else None
         self._wall_kernel = make_wall_kernel(model.exponent_class)
         self._bad = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._graph = None
@@ -206,11 +212,30 @@ class Solver:
         model, dt = self.model, self.dt
         self.pairs.check_displacement(state.x)
         wp.capture_if(self.pairs.need_rebuild, on_true=lambda: self.rebuild_pairs(state))
-        launch_narrowphase(self._narrow, model, state, self.pairs, self.contacts)
-        launch_pair_forces(model, state, self.pairs, self.contacts, self.law_pp, dt)
+        self._pair_contacts(state, dt)
         launch_wall_forces(self._wall_kernel, model, state, self.walls, self.law_pw, dt)
         launch_move_walls(self.walls, dt)
         integrate_particles(model, state, dt)
+
+    def _pair_contacts(self, state: State, dt: float) -> None:
+        """Narrow phase and contact law of every candidate pair (fused kernel or the two-kernel path)."""
+        if self.fused:
+            launch_contact_step(self._contact_kernel, self.model, state, self.pairs, self.contacts, self.law_pp, dt)
+        else:
+            launch_narrowphase(self._narrow, self.model, state, self.pairs, self.contacts)
+            launch_pair_forces(self.model, state, self.pairs, self.contacts, self.law_pp, dt)
+
+    def contact_geometry(self, state: State) -> ContactData:
+        """The full narrow-phase output (normal, both points, radii, flags, iterations) of every slot for the
+        current ``state``, in a new :class:`ContactData`, starting from the pairs' warm starts; the solver's own
+        arrays (warm starts, histories, counters) are left untouched, so calling it does not change a run.
+        Allocates; for diagnostics between steps."""
+        self._ensure_built(state)
+        out = ContactData(self.pairs.capacity, self.device, geometry=True)
+        for name in ("warm_a", "warm_b", "warm_flag"):
+            wp.copy(getattr(out, name), getattr(self.contacts, name))
+        launch_narrowphase(self._narrow, self.model, state, self.pairs, out)
+        return out
 
     def evaluate_contacts(self, state: State) -> None:
         """Evaluate the contact geometry and forces of the current state without advancing it (for output at
@@ -218,8 +243,7 @@ class Solver:
         history and dissipation unchanged), and the force accumulators are cleared again."""
         self._ensure_built(state)
         model = self.model
-        launch_narrowphase(self._narrow, model, state, self.pairs, self.contacts)
-        launch_pair_forces(model, state, self.pairs, self.contacts, self.law_pp, 0.0)
+        self._pair_contacts(state, 0.0)
         launch_wall_forces(self._wall_kernel, model, state, self.walls, self.law_pw, 0.0)
         state.f.zero_()
         state.t.zero_()
@@ -328,7 +352,7 @@ class Solver:
                 if cap < self.pairs.capacity:
                     n = self.model.particle_count
                     self.pairs = PairList(n, cap, self.skin, self.device)
-                    self.contacts = ContactData(cap, self.device)
+                    self.contacts = ContactData(cap, self.device, geometry=not self.fused)
                     self._graph = None
                     self.rebuild_pairs(state)
 

@@ -87,3 +87,31 @@ def test_narrow_failures_are_counted(device):
     assert solver.diagnostics.narrow_failures > 0
     assert solver.diagnostics.narrow_fallbacks >= solver.diagnostics.narrow_failures
     assert np.isfinite(st.x.numpy()).all()
+
+
+def test_fused_contact_kernel_equals_two_kernel_path(device):
+    """The solver's default fused contact kernel (narrow phase and contact law in one thread) against the
+    two-kernel path that stores the full geometry in between (the unoptimised reference): both call the same
+    device functions, so a falling, compacting B = 3 pack (contacts forming, sliding, warm starts and tangential
+    history carried across rebuilds) ends in the same state: bit for bit on the CPU (same operations, same order);
+    on CUDA the float atomics sum in run-dependent order, so within the growth of float32 round-off over 1,500
+    steps (1e-5 m here, 1e-3 of a particle size). ``contact_geometry`` returns the full narrow-phase output
+    without changing the run."""
+    model, st = _pack(device)
+    fused = Solver(model, 2.0e-5, check_interval=100)
+    fused.simulate(st, 1000)
+    geo = fused.contact_geometry(st)
+    fused.simulate(st, 500)
+    model2, st2 = _pack(device)
+    two = Solver(model2, 2.0e-5, check_interval=100, fused=False)
+    two.simulate(st2, 1500)
+    assert fused.contacts.normal.shape[0] == 0 and two.contacts.normal.shape[0] == two.pairs.capacity
+    n = int(fused.pairs.pair_count.numpy()[0])
+    assert np.count_nonzero(fused.contacts.status.numpy()[:n] == 1) >= 10  # contacts exist at the end
+    assert geo.normal.shape[0] == fused.pairs.capacity and np.isfinite(geo.normal.numpy()).all()
+    for name in ("x", "q", "v", "w"):
+        a, b = getattr(st, name).numpy(), getattr(st2, name).numpy()
+        if device == "cpu":
+            assert np.array_equal(a, b), name
+        elif name == "x":
+            assert np.abs(a - b).max() < 1e-5

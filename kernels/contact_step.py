@@ -1,0 +1,155 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Fused particle-particle contact stage: the narrow phase and the contact law of a pair in one thread.
+
+The two-kernel path (``narrowphase.py`` then ``contact_force.pair_forces``) stores every pair's normal, both
+contact points, curvature radii and iteration counts, and reads them back in the next launch. The step itself
+needs them only in registers, so the solver's default path runs this kernel instead: one launch per step less,
+about 40 bytes per pair-list slot less memory (normal, both points, packed flags), and less memory traffic.
+Both paths call the same device functions (``make_pair_geometry`` and ``pair_contact_force``), so they give the
+same forces; the full geometry stays available on demand (``Solver.contact_geometry``) and for the tests.
+
+Per slot this kernel writes ``status``, ``overlap``, ``radii`` (for the elastic-energy ledger, evaluated on
+demand), ``normal_force`` and the persistent warm starts and tangential history.
+"""
+
+import warp as wp
+from sqwarp.kernels.contact_force import ContactLaw, pair_contact_force
+from sqwarp.kernels.narrowphase import STATUS_CONTACT, NarrowphaseSettings, make_pair_geometry
+
+_KERNELS: dict = {}
+
+
+def make_contact_kernel(
+    exponents: tuple[float, float] | None, settings: NarrowphaseSettings | None = None, precision: str = "float32"
+):
+    """Fused narrow-phase + contact-law kernel for one exponent class and narrow-phase precision (cached)."""
+    settings = settings or NarrowphaseSettings()
+    key = (exponents, settings, precision)
+    if key in _KERNELS:
+        return _KERNELS[key]
+    geometry = make_pair_geometry(exponents, settings, precision)
+
+    @wp.kernel(enable_backward=False)
+    def contact_step(
+        pair_i: wp.array(dtype=wp.int32),
+        pair_j: wp.array(dtype=wp.int32),
+        pair_count: wp.array(dtype=wp.int32),
+        x: wp.array(dtype=wp.vec3),
+        q: wp.array(dtype=wp.quat),
+        v: wp.array(dtype=wp.vec3),
+        w: wp.array(dtype=wp.vec3),
+        semi_axes: wp.array(dtype=wp.vec3),
+        exponents_: wp.array(dtype=wp.vec2),
+        bounding_radius: wp.array(dtype=float),
+        equivalent_radius: wp.array(dtype=float),
+        mass: wp.array(dtype=float),
+        law: ContactLaw,
+        dt: float,
+        warm_a: wp.array(dtype=wp.vec3),
+        warm_b: wp.array(dtype=wp.vec3),
+        warm_flag: wp.array(dtype=wp.int32),
+        hist_xi: wp.array(dtype=wp.vec3),
+        hist_es: wp.array(dtype=float),
+        # outputs
+        status: wp.array(dtype=wp.int32),
+        overlap: wp.array(dtype=float),
+        radii: wp.array(dtype=wp.vec2),
+        normal_force: wp.array(dtype=float),
+        f: wp.array(dtype=wp.vec3),
+        torque: wp.array(dtype=wp.vec3),
+        dissipated: wp.array(dtype=wp.float64),
+        stats: wp.array(dtype=wp.int32),
+    ):
+        p = wp.tid()
+        if p >= wp.min(pair_count[0], pair_i.shape[0]):
+            return
+        st, n, ov, pa, pb, rr, inf = geometry(
+            p,
+            pair_i,
+            pair_j,
+            x,
+            q,
+            semi_axes,
+            exponents_,
+            bounding_radius,
+            equivalent_radius,
+            warm_a,
+            warm_b,
+            warm_flag,
+            stats,
+        )
+        status[p] = st
+        overlap[p] = ov
+        if st != STATUS_CONTACT:
+            hist_xi[p] = wp.vec3(0.0)
+            hist_es[p] = 0.0
+            normal_force[p] = 0.0
+            return
+        radii[p] = rr
+        fn, xi, es = pair_contact_force(
+            pair_i[p],
+            pair_j[p],
+            n,
+            ov,
+            0.5 * (pa + pb),
+            rr,
+            x,
+            v,
+            w,
+            mass,
+            equivalent_radius,
+            law,
+            dt,
+            hist_xi[p],
+            hist_es[p],
+            f,
+            torque,
+            dissipated,
+        )
+        hist_xi[p] = xi
+        hist_es[p] = es
+        normal_force[p] = fn
+
+    _KERNELS[key] = contact_step
+    return contact_step
+
+
+def launch_contact_step(kernel, model, state, pairs, contacts, law: ContactLaw, dt: float) -> None:
+    """Narrow phase and contact law of every slot of ``pairs`` in one launch, adding forces and torques to
+    ``state.f``/``state.t``. No allocation, no host synchronisation (capturable)."""
+    wp.launch(
+        kernel,
+        dim=pairs.capacity,
+        inputs=[
+            pairs.pair_i,
+            pairs.pair_j,
+            pairs.pair_count,
+            state.x,
+            state.q,
+            state.v,
+            state.w,
+            model.semi_axes,
+            model.exponents,
+            model.bounding_radius,
+            model.equivalent_radius,
+            model.mass,
+            law,
+            float(dt),
+            contacts.warm_a,
+            contacts.warm_b,
+            contacts.warm_flag,
+            contacts.hist_xi,
+            contacts.hist_es,
+        ],
+        outputs=[
+            contacts.status,
+            contacts.overlap,
+            contacts.radii,
+            contacts.normal_force,
+            state.f,
+            state.t,
+            state.dissipated,
+            contacts.stats,
+        ],
+        device=model.device,
+    )
