@@ -2,9 +2,10 @@
 """Narrow-phase precision on a whole collapse: the same run with the float32 and the float64 narrow phase.
 
 Runs a column config (default: the embedded demo) twice, ``solver.narrowphase_precision = float32`` and
-``float64``, same seed, same device, and reports per precision: the energy-balance error
+``float64``, same seed, same device, plus a float32 run with the next seed (the spread between realisations),
+and reports per run: the energy-balance error
 ``max_t |E_p + E_k + E_d + E_el - W_wall - (same at t = 0)| / E_p0``, the final runout and deposit height,
-narrow-phase failures and fallbacks, and the wall time; and the difference of the two runs' metrics. A
+narrow-phase failures and fallbacks, and the wall time. A
 granular collapse is chaotic, so the two runs' particles part ways after a while; the comparison is of the
 statistics the study reports, not of trajectories.
 
@@ -69,16 +70,20 @@ def main() -> None:
     name = base["run"]["name"]
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for prec in ("float32", "float64"):
+        # the third run measures the spread between realisations (another seed, float32), the scale against which
+        # a difference between the precisions means anything for a chaotic collapse
+        runs = (("float32", "float32", 0), ("float64", "float64", 0), ("float32_seed+1", "float32", 1))
+        for label, prec, dseed in runs:
             cfg = json.loads(json.dumps(base))
             cfg.setdefault("solver", {})["narrowphase_precision"] = prec
+            cfg["run"]["seed"] = int(cfg["run"].get("seed", 0)) + dseed
             cfg.setdefault("output", {})["render_times"] = []
             t0 = time.perf_counter()
-            res = run(cfg, out=os.path.join(tmp, prec), device=args.device, progress=False)
+            res = run(cfg, out=os.path.join(tmp, label), device=args.device, progress=False)
             wall = time.perf_counter() - t0
             err, e0 = balance_error(str(res.out / "result.h5"))
             m = res.metrics
-            rows[prec] = {
+            rows[label] = {
                 "energy_balance_error_rel": err,
                 "initial_potential_energy": e0,
                 "runout_distance": m.get("runout_distance"),
@@ -91,9 +96,9 @@ def main() -> None:
                 "wall_time_s": wall,
                 "solver_steps_per_s": res.summary["run"].get("solver_steps_per_s"),
             }
-            r = rows[prec]
+            r = rows[label]
             print(
-                f"{prec}: balance error {err:.2e} of E_p0, L_f {r['runout_distance']:.4f} m, "
+                f"{label}: balance error {err:.2e} of E_p0, L_f {r['runout_distance']:.4f} m, "
                 f"H_f {r['deposit_height']:.4f} m, failures {r['narrow_failures']}, wall {wall:.0f} s",
                 flush=True,
             )
