@@ -34,6 +34,7 @@ case "$1" in
     $B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 2>&1 | F | tee -a "$OUT/bench_all.log"
     $B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 --two-kernel 2>&1 | F | tee -a "$OUT/bench_all.log"
     $B --n 100000 --shapes A1-B2 A1-B5 A3-B2 --steps 500 --settle-steps 6000 2>&1 | F | tee -a "$OUT/bench_all.log"
+    $B --n 100000 --shapes A1-B2 --steps 500 --settle-steps 6000 --deterministic 2>&1 | F | tee -a "$OUT/bench_all.log"
     $B --n 1000000 --shapes A1-B2 A1-B5 A3-B2 --steps 200 --settle-steps 3000 --snapshot host 2>&1 | F \
       | tee -a "$OUT/bench_all.log"
     ;;

@@ -46,6 +46,7 @@ def build_case(
     snapshot: str = "device",
     precision: str = "float32",
     fused: bool = True,
+    deterministic: bool = False,
 ):
     """A model, state and solver for ``n`` particles on a lattice in a box (floor + 4 side walls)."""
     from sqwarp.model import Material, Model
@@ -77,7 +78,15 @@ def build_case(
     model = Model.from_shapes([shape] * n, material=mat, device=device, walls=box_walls(lo, hi))
     state = State(n, device)
     state.set_from_numpy(x, q)
-    solver = Solver(model, 1.0e-5, check_interval=100, snapshot=snapshot, precision=precision, fused=fused)
+    solver = Solver(
+        model,
+        1.0e-5,
+        check_interval=100,
+        snapshot=snapshot,
+        precision=precision,
+        fused=fused,
+        deterministic=deterministic,
+    )
     return model, state, solver
 
 
@@ -90,13 +99,16 @@ def run_case(
     snapshot: str = "device",
     precision: str = "float32",
     fused: bool = True,
+    deterministic: bool = False,
 ) -> dict:
     A, B = parse_shape(tag)
     dev = wp.get_device(device)
     gc.collect()
     wp.synchronize_device(device)
     mem0 = int(wp.get_mempool_used_mem_current(dev)) if dev.is_cuda and wp.is_mempool_enabled(dev) else None
-    model, state, solver = build_case(A, B, n, device, snapshot=snapshot, precision=precision, fused=fused)
+    model, state, solver = build_case(
+        A, B, n, device, snapshot=snapshot, precision=precision, fused=fused, deterministic=deterministic
+    )
     t0 = time.perf_counter()
     solver.simulate(state, settle_steps)  # settling (includes compilation and the first graph capture)
     wp.synchronize_device(device)
@@ -150,6 +162,7 @@ def run_case(
         "graph_capture": bool(solver.use_graph),
         "snapshot": snapshot,
         "contact_path": "fused" if fused else "two-kernel",
+        "deterministic": deterministic,
         "pair_list_capacity_per_particle": solver.pairs.capacity / n,
         "host": platform.node(),
     }
@@ -199,6 +212,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--settle-steps", type=int, default=6000)
     ap.add_argument("--snapshot", choices=("device", "host"), default="device", help="rollback copies' location")
+    ap.add_argument("--deterministic", action="store_true", help="bitwise repeatable GPU mode (its cost)")
     ap.add_argument("--two-kernel", action="store_true", help="narrow phase and contact law as two kernels")
     ap.add_argument("--precision", choices=("float32", "float64"), default="float32", help="narrow-phase solve")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
@@ -225,14 +239,22 @@ def main() -> None:
     for n in args.n:
         for tag in args.shapes:
             r = run_case(
-                tag, n, args.device, args.steps, args.settle_steps, args.snapshot, args.precision, not args.two_kernel
+                tag,
+                n,
+                args.device,
+                args.steps,
+                args.settle_steps,
+                args.snapshot,
+                args.precision,
+                not args.two_kernel,
+                args.deterministic,
             )
             if base is not None:
                 r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
                 r["ratio_to_example_dem"] = r["particle_steps_per_s"] / base["particle_steps_per_s"]
             rows.append(r)
             suffix = ("_hostsnap" if args.snapshot == "host" else "") + ("_np64" if args.precision == "float64" else "")
-            suffix += "_twokernel" if args.two_kernel else ""
+            suffix += ("_twokernel" if args.two_kernel else "") + ("_deterministic" if args.deterministic else "")
             name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}{suffix}.json"
             with open(os.path.join(args.out, name), "w") as fh:
                 json.dump(r, fh, indent=2)

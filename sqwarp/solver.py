@@ -141,15 +141,18 @@ class Solver:
         self.check_interval = int(check_interval)
         is_cuda = wp.get_device(self.device).is_cuda
         self.use_graph = is_cuda if use_graph is None else (bool(use_graph) and is_cuda)
+        self._narrow = make_narrowphase_kernel(model.exponent_class, self.settings, precision)
+        self._contact_kernel = make_contact_kernel(model.exponent_class, self.settings, precision) if fused else None
         if deterministic:
             import sqwarp.kernels.contact_force as cf
             import sqwarp.kernels.integrate as ig
 
-            for mod in (cf, ig):
+            # every module with floating-point atomics into shared sums: the pair forces (module-level kernel),
+            # the fused contact kernel (a factory kernel, so its own Warp module) and the energy sums
+            mods = [cf, ig] + ([self._contact_kernel.module] if fused else [])
+            for mod in mods:
                 wp.set_module_options({"deterministic": wp.DeterministicMode.RUN_TO_RUN}, module=mod)
         self.deterministic = bool(deterministic)
-        self._narrow = make_narrowphase_kernel(model.exponent_class, self.settings, precision)
-        self._contact_kernel = make_contact_kernel(model.exponent_class, self.settings, precision) if fused else None
         self._wall_kernel = make_wall_kernel(model.exponent_class)
         self._bad = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._graph = None
