@@ -24,19 +24,20 @@ case "$1" in
       | tee "$OUT/bench.log"
     ;;
   all)
-    # the whole throughput study in one call, cheapest first, each case's JSON written as it finishes: baseline,
-    # N = 1e4 and the tall column's size (fused and two-kernel), 1e5, then 1e6 (snapshot on the host: the memory
-    # target's configuration)
+    # the whole throughput study in one call, most important first, each case's JSON written as it finishes (a
+    # call cut short keeps what finished): the baseline and N = 1e4 A1-B2 (the ratio), N = 1e6 for the three
+    # shapes with the snapshot on the host (the 2e8 and 1 kB targets), the tall column's size (10,000 steps/s),
+    # 1e5, the other 1e4 shapes, the deterministic mode's cost and the two-kernel path
     B="python3 bench/throughput.py --device cuda:0 --out $OUT"
     F() { grep -v "^Module\|^   \|took"; }
-    $B --n 10000 --shapes A1-B2 A1-B5 A3-B2 --steps 500 --settle-steps 6000 --baseline .gpu/example_dem.py 2>&1 \
-      | F | tee "$OUT/bench_all.log"
-    $B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 2>&1 | F | tee -a "$OUT/bench_all.log"
-    $B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 --two-kernel 2>&1 | F | tee -a "$OUT/bench_all.log"
-    $B --n 100000 --shapes A1-B2 A1-B5 A3-B2 --steps 500 --settle-steps 6000 2>&1 | F | tee -a "$OUT/bench_all.log"
-    $B --n 100000 --shapes A1-B2 --steps 500 --settle-steps 6000 --deterministic 2>&1 | F | tee -a "$OUT/bench_all.log"
-    $B --n 1000000 --shapes A1-B2 A1-B5 A3-B2 --steps 200 --settle-steps 3000 --snapshot host 2>&1 | F \
-      | tee -a "$OUT/bench_all.log"
+    L="$OUT/bench_all.log"
+    $B --n 10000 --shapes A1-B2 --steps 500 --settle-steps 6000 --baseline .gpu/example_dem.py 2>&1 | F | tee "$L"
+    $B --n 1000000 --shapes A1-B2 A1-B5 A3-B2 --steps 200 --settle-steps 3000 --snapshot host 2>&1 | F | tee -a "$L"
+    $B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 2>&1 | F | tee -a "$L"
+    $B --n 100000 --shapes A1-B2 A1-B5 A3-B2 --steps 500 --settle-steps 6000 2>&1 | F | tee -a "$L"
+    $B --n 10000 --shapes A1-B5 A3-B2 --steps 500 --settle-steps 6000 2>&1 | F | tee -a "$L"
+    $B --n 100000 --shapes A1-B2 --steps 500 --settle-steps 6000 --deterministic 2>&1 | F | tee -a "$L"
+    $B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 --two-kernel 2>&1 | F | tee -a "$L"
     ;;
   bench1m)
     python3 bench/throughput.py --device cuda:0 --n 1000000 --shapes ${SHAPES:-A1-B2 A1-B5 A3-B2} --steps 200 \
