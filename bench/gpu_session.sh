@@ -29,7 +29,8 @@ case "$1" in
     # shapes with the snapshot on the host (the 2e8 and 1 kB targets), the tall column's size (10,000 steps/s),
     # 1e5, the other 1e4 shapes, the deterministic mode's cost and the two-kernel path
     B="python3 bench/throughput.py --device cuda:0 --out $OUT"
-    F() { grep -v "^Module\|^   \|took"; }
+    # keep the result lines (they start with spaces: the card name is right-aligned), drop Warp's module lines
+    F() { grep -v "^Module \|took"; }
     L="$OUT/bench_all.log"
     $B --n 10000 --shapes A1-B2 --steps 500 --settle-steps 6000 --baseline .gpu/example_dem.py 2>&1 | F | tee "$L"
     $B --n 1000000 --shapes A1-B2 A1-B5 A3-B2 --steps 200 --settle-steps 3000 --snapshot host 2>&1 | F | tee -a "$L"
@@ -67,3 +68,5 @@ case "$1" in
     done
     ;;
 esac
+# a call brings back only a few files: bundle the JSON results into one archive
+( cd "$OUT" && ls *.json > /dev/null 2>&1 && tar czf results.tgz *.json && rm -f *.json )
