@@ -35,6 +35,7 @@ Contact radius: each body's curvature radius ``1/|K_mean|`` at its own contact p
 from __future__ import annotations
 
 import warp as wp
+from sqwarp.kernels.integrate import deterministic_options
 from sqwarp.kernels.narrowphase import STATUS_CONTACT
 
 
@@ -206,64 +207,78 @@ def pair_contact_force(
     return fn, xi, es
 
 
-@wp.kernel(enable_backward=False)
-def pair_forces(
-    pair_i: wp.array(dtype=wp.int32),
-    pair_j: wp.array(dtype=wp.int32),
-    pair_count: wp.array(dtype=wp.int32),
-    status: wp.array(dtype=wp.int32),
-    normal: wp.array(dtype=wp.vec3),
-    overlap: wp.array(dtype=float),
-    point_a: wp.array(dtype=wp.vec3),
-    point_b: wp.array(dtype=wp.vec3),
-    radii: wp.array(dtype=wp.vec2),
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    w: wp.array(dtype=wp.vec3),
-    mass: wp.array(dtype=float),
-    equivalent_radius: wp.array(dtype=float),
-    law: ContactLaw,
-    dt: float,
-    hist_xi: wp.array(dtype=wp.vec3),
-    hist_es: wp.array(dtype=float),
-    # outputs
-    f: wp.array(dtype=wp.vec3),
-    torque: wp.array(dtype=wp.vec3),
-    dissipated: wp.array(dtype=wp.float64),
-    normal_force: wp.array(dtype=float),
-):
-    p = wp.tid()
-    if p >= wp.min(pair_count[0], pair_i.shape[0]):
-        return
-    if status[p] != STATUS_CONTACT:
-        hist_xi[p] = wp.vec3(0.0)
-        hist_es[p] = 0.0
-        normal_force[p] = 0.0
-        return
-    c = 0.5 * (point_a[p] + point_b[p])
-    fn, xi, es = pair_contact_force(
-        pair_i[p],
-        pair_j[p],
-        normal[p],
-        overlap[p],
-        c,
-        radii[p],
-        x,
-        v,
-        w,
-        mass,
-        equivalent_radius,
-        law,
-        dt,
-        hist_xi[p],
-        hist_es[p],
-        f,
-        torque,
-        dissipated,
-    )
-    hist_xi[p] = xi
-    hist_es[p] = es
-    normal_force[p] = fn
+_PAIR_FORCE_KERNELS: dict = {}
+
+
+def make_pair_forces_kernel(deterministic: bool = False):
+    """The pair-force kernel of the two-kernel path, in Warp's deterministic mode if asked (cached)."""
+    if deterministic in _PAIR_FORCE_KERNELS:
+        return _PAIR_FORCE_KERNELS[deterministic]
+
+    @wp.kernel(enable_backward=False, **deterministic_options(deterministic))
+    def pair_forces(
+        pair_i: wp.array(dtype=wp.int32),
+        pair_j: wp.array(dtype=wp.int32),
+        pair_count: wp.array(dtype=wp.int32),
+        status: wp.array(dtype=wp.int32),
+        normal: wp.array(dtype=wp.vec3),
+        overlap: wp.array(dtype=float),
+        point_a: wp.array(dtype=wp.vec3),
+        point_b: wp.array(dtype=wp.vec3),
+        radii: wp.array(dtype=wp.vec2),
+        x: wp.array(dtype=wp.vec3),
+        v: wp.array(dtype=wp.vec3),
+        w: wp.array(dtype=wp.vec3),
+        mass: wp.array(dtype=float),
+        equivalent_radius: wp.array(dtype=float),
+        law: ContactLaw,
+        dt: float,
+        hist_xi: wp.array(dtype=wp.vec3),
+        hist_es: wp.array(dtype=float),
+        # outputs
+        f: wp.array(dtype=wp.vec3),
+        torque: wp.array(dtype=wp.vec3),
+        dissipated: wp.array(dtype=wp.float64),
+        normal_force: wp.array(dtype=float),
+    ):
+        p = wp.tid()
+        if p >= wp.min(pair_count[0], pair_i.shape[0]):
+            return
+        if status[p] != STATUS_CONTACT:
+            hist_xi[p] = wp.vec3(0.0)
+            hist_es[p] = 0.0
+            normal_force[p] = 0.0
+            return
+        c = 0.5 * (point_a[p] + point_b[p])
+        fn, xi, es = pair_contact_force(
+            pair_i[p],
+            pair_j[p],
+            normal[p],
+            overlap[p],
+            c,
+            radii[p],
+            x,
+            v,
+            w,
+            mass,
+            equivalent_radius,
+            law,
+            dt,
+            hist_xi[p],
+            hist_es[p],
+            f,
+            torque,
+            dissipated,
+        )
+        hist_xi[p] = xi
+        hist_es[p] = es
+        normal_force[p] = fn
+
+    _PAIR_FORCE_KERNELS[deterministic] = pair_forces
+    return pair_forces
+
+
+pair_forces = make_pair_forces_kernel(False)
 
 
 def make_contact_law(
@@ -289,10 +304,10 @@ def make_contact_law(
     return law
 
 
-def launch_pair_forces(model, state, pairs, contacts, law: ContactLaw, dt: float) -> None:
+def launch_pair_forces(model, state, pairs, contacts, law: ContactLaw, dt: float, deterministic: bool = False) -> None:
     """Apply the contact law to every touching pair, adding forces and torques to ``state.f``/``state.t``."""
     wp.launch(
-        pair_forces,
+        make_pair_forces_kernel(deterministic),
         dim=pairs.capacity,
         inputs=[
             pairs.pair_i,

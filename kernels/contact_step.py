@@ -14,22 +14,27 @@ demand), ``normal_force`` and the persistent warm starts and tangential history.
 
 import warp as wp
 from sqwarp.kernels.contact_force import ContactLaw, pair_contact_force
+from sqwarp.kernels.integrate import deterministic_options
 from sqwarp.kernels.narrowphase import STATUS_CONTACT, NarrowphaseSettings, make_pair_geometry
 
 _KERNELS: dict = {}
 
 
 def make_contact_kernel(
-    exponents: tuple[float, float] | None, settings: NarrowphaseSettings | None = None, precision: str = "float32"
+    exponents: tuple[float, float] | None,
+    settings: NarrowphaseSettings | None = None,
+    precision: str = "float32",
+    deterministic: bool = False,
 ):
-    """Fused narrow-phase + contact-law kernel for one exponent class and narrow-phase precision (cached)."""
+    """Fused narrow-phase + contact-law kernel for one exponent class and narrow-phase precision, in Warp's
+    deterministic mode if asked (cached)."""
     settings = settings or NarrowphaseSettings()
-    key = (exponents, settings, precision)
+    key = (exponents, settings, precision, deterministic)
     if key in _KERNELS:
         return _KERNELS[key]
     geometry = make_pair_geometry(exponents, settings, precision)
 
-    @wp.kernel(enable_backward=False)
+    @wp.kernel(enable_backward=False, **deterministic_options(deterministic))
     def contact_step(
         pair_i: wp.array(dtype=wp.int32),
         pair_j: wp.array(dtype=wp.int32),

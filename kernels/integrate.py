@@ -225,37 +225,60 @@ def integrate_particles(model, state, dt: float, *, lock_rotation: bool | None =
     )
 
 
-@wp.kernel
-def energies_kernel(
-    mass: wp.array(dtype=wp.float32),
-    inertia: wp.array(dtype=wp.vec3),
-    gravity: wp.vec3,
-    x: wp.array(dtype=wp.vec3),
-    q: wp.array(dtype=wp.quat),
-    v: wp.array(dtype=wp.vec3),
-    w: wp.array(dtype=wp.vec3),
-    dissipated: wp.array(dtype=wp.float64),
-    # outputs
-    out: wp.array(dtype=wp.float64),
-):
-    """Per-particle contributions to ``out`` (5,) float64 [J], see :func:`compute_energies`."""
-    tid = wp.tid()
-    m = wp.float64(mass[tid])
-    vi = to_vec3d(v[tid])
-    # float64 so that the sums over many particles are not limited by float32 round-off
-    wb = body_frame(q[tid], w[tid])
-    Ii = to_vec3d(inertia[tid])
-    gx = wp.dot(to_vec3d(gravity), to_vec3d(x[tid]))
-    v2 = wp.dot(vi, vi)
-    erot = wp.dot(Ii, wp.cw_mul(wb, wb))
-    half = wp.float64(0.5)
-    wp.atomic_add(out, 0, -m * gx)
-    wp.atomic_add(out, 1, half * m * v2)
-    wp.atomic_add(out, 2, half * erot)
-    wp.atomic_add(out, 3, dissipated[tid])
+def deterministic_options(deterministic: bool) -> dict:
+    """Keyword arguments of ``@wp.kernel`` for a kernel whose floating-point atomics must sum in a fixed order:
+    its own Warp module compiled in Warp's deterministic mode (scatter, sort, reduce). Per kernel, so a
+    deterministic solver leaves every other solver in the process unchanged."""
+    if not deterministic:
+        return {}
+    return {"module": "unique", "module_options": {"deterministic": wp.DeterministicMode.RUN_TO_RUN}}
 
 
-def compute_energies(model, state, out: wp.array) -> None:
+_ENERGY_KERNELS: dict = {}
+
+
+def make_energies_kernel(deterministic: bool = False):
+    """The energy-sum kernel, in Warp's deterministic mode if asked (cached)."""
+    if deterministic in _ENERGY_KERNELS:
+        return _ENERGY_KERNELS[deterministic]
+
+    @wp.kernel(**deterministic_options(deterministic))
+    def energies_kernel(
+        mass: wp.array(dtype=wp.float32),
+        inertia: wp.array(dtype=wp.vec3),
+        gravity: wp.vec3,
+        x: wp.array(dtype=wp.vec3),
+        q: wp.array(dtype=wp.quat),
+        v: wp.array(dtype=wp.vec3),
+        w: wp.array(dtype=wp.vec3),
+        dissipated: wp.array(dtype=wp.float64),
+        # outputs
+        out: wp.array(dtype=wp.float64),
+    ):
+        """Per-particle contributions to ``out`` (5,) float64 [J], see :func:`compute_energies`."""
+        tid = wp.tid()
+        m = wp.float64(mass[tid])
+        vi = to_vec3d(v[tid])
+        # float64 so that the sums over many particles are not limited by float32 round-off
+        wb = body_frame(q[tid], w[tid])
+        Ii = to_vec3d(inertia[tid])
+        gx = wp.dot(to_vec3d(gravity), to_vec3d(x[tid]))
+        v2 = wp.dot(vi, vi)
+        erot = wp.dot(Ii, wp.cw_mul(wb, wb))
+        half = wp.float64(0.5)
+        wp.atomic_add(out, 0, -m * gx)
+        wp.atomic_add(out, 1, half * m * v2)
+        wp.atomic_add(out, 2, half * erot)
+        wp.atomic_add(out, 3, dissipated[tid])
+
+    _ENERGY_KERNELS[deterministic] = energies_kernel
+    return energies_kernel
+
+
+energies_kernel = make_energies_kernel(False)
+
+
+def compute_energies(model, state, out: wp.array, deterministic: bool = False) -> None:
     """Zero ``out`` and accumulate the system's energies into it [J] (no allocation, no sync).
 
     Entries: ``[0]`` potential ``sum m (-g . x)`` (zero at the origin), ``[1]`` translational kinetic
@@ -266,13 +289,14 @@ def compute_energies(model, state, out: wp.array) -> None:
         model: :class:`sqwarp.model.Model` (``mass``, ``inertia``, ``gravity``).
         state: :class:`sqwarp.state.State`.
         out: (5,) float64 array on the state's device.
+        deterministic: sum in a fixed order (bitwise repeatable on CUDA; see :func:`deterministic_options`).
     """
     out.zero_()
     n = state.particle_count
     if n == 0:
         return
     wp.launch(
-        energies_kernel,
+        make_energies_kernel(deterministic),
         dim=n,
         inputs=[
             model.mass,
@@ -289,7 +313,7 @@ def compute_energies(model, state, out: wp.array) -> None:
     )
 
 
-def energies(model, state) -> dict[str, float]:
+def energies(model, state, deterministic: bool = False) -> dict[str, float]:
     """Host helper: allocate, launch :func:`compute_energies`, read back (synchronises; not for the hot loop).
 
     Returns:
@@ -297,7 +321,7 @@ def energies(model, state) -> dict[str, float]:
         kinetic) and ``"total"`` (mechanical + dissipated).
     """
     out = wp.zeros(len(ENERGY_NAMES), dtype=wp.float64, device=state.x.device)
-    compute_energies(model, state, out)
+    compute_energies(model, state, out, deterministic)
     e = out.numpy().astype(np.float64)
     d = {name: float(val) for name, val in zip(ENERGY_NAMES, e, strict=True)}
     d["mechanical"] = d["potential"] + d["kinetic_translational"] + d["kinetic_rotational"]

@@ -109,7 +109,7 @@ def _sample(solver, state, model, semi_min: np.ndarray, diag0: tuple[int, int]) 
     from sqwarp.kernels.integrate import energies
     from sqwarp.metrics import deposit_mask
 
-    e = energies(model, state)
+    e = energies(model, state, solver.deterministic)
     cnt = int(min(solver.pairs.pair_count.numpy()[0], solver.pairs.capacity))
     c = solver.contacts
     status = c.status.numpy()[:cnt]
@@ -328,7 +328,7 @@ def run(
                 solver.set_wall_velocity(GATE, (0.0, 0.0, col["gate_speed"]))
         from sqwarp.kernels.integrate import energies
 
-        E_p0 = energies(model, state)["potential"]
+        E_p0 = energies(model, state, solver.deterministic)["potential"]
     solver.check_interval = sched["block"]
     semi = model.semi_axes.numpy()
     semi_min = semi.min(axis=1).astype(np.float64)

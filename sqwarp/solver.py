@@ -97,9 +97,10 @@ class Solver:
             (pinned host memory: about 400 bytes per particle less device memory, for the largest systems, at the
             cost of two device-host copies of the persistent arrays per block).
         deterministic: make GPU runs bitwise repeatable: the floating-point atomic accumulations of the pair
-            forces (and of the energy sums) use Warp's deterministic mode (scatter, sort, reduce) instead of
-            order-dependent atomics. CPU runs are deterministic either way. Process-wide: it sets the options
-            of the two kernel modules.
+            forces use Warp's deterministic mode (scatter, sort, reduce) instead of order-dependent atomics
+            (kernel variants of their own; other solvers are unaffected; pass the flag to ``energies`` for the
+            energy sums). CPU runs are deterministic either way. Measured on an H100: 8.7x slower, and Warp's
+            scatter records take about 150 kB per particle.
     """
 
     def __init__(
@@ -142,17 +143,12 @@ class Solver:
         is_cuda = wp.get_device(self.device).is_cuda
         self.use_graph = is_cuda if use_graph is None else (bool(use_graph) and is_cuda)
         self._narrow = make_narrowphase_kernel(model.exponent_class, self.settings, precision)
-        self._contact_kernel = make_contact_kernel(model.exponent_class, self.settings, precision) if fused else None
-        if deterministic:
-            import sqwarp.kernels.contact_force as cf
-            import sqwarp.kernels.integrate as ig
-
-            # every module with floating-point atomics into shared sums: the pair forces (module-level kernel),
-            # the fused contact kernel (a factory kernel, so its own Warp module) and the energy sums
-            mods = [cf, ig] + ([self._contact_kernel.module] if fused else [])
-            for mod in mods:
-                wp.set_module_options({"deterministic": wp.DeterministicMode.RUN_TO_RUN}, module=mod)
         self.deterministic = bool(deterministic)
+        # the kernels with floating-point atomics into shared sums (contact forces, energies) come in a
+        # deterministic variant of their own, so this solver's choice does not affect any other
+        self._contact_kernel = (
+            make_contact_kernel(model.exponent_class, self.settings, precision, self.deterministic) if fused else None
+        )
         self._wall_kernel = make_wall_kernel(model.exponent_class)
         self._bad = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._graph = None
@@ -226,7 +222,7 @@ class Solver:
             launch_contact_step(self._contact_kernel, self.model, state, self.pairs, self.contacts, self.law_pp, dt)
         else:
             launch_narrowphase(self._narrow, self.model, state, self.pairs, self.contacts)
-            launch_pair_forces(self.model, state, self.pairs, self.contacts, self.law_pp, dt)
+            launch_pair_forces(self.model, state, self.pairs, self.contacts, self.law_pp, dt, self.deterministic)
 
     def contact_geometry(self, state: State) -> ContactData:
         """The full narrow-phase output (normal, both points, radii, flags, iterations) of every slot for the

@@ -55,6 +55,24 @@ def test_cpu_runs_are_bitwise_repeatable():
     assert a[2].diagnostics.narrow_failures == 0
 
 
+def test_deterministic_variant_is_per_solver(device):
+    """The deterministic kernels are variants of their own: a deterministic solver computes the same dynamics
+    (on the CPU, where both sum in the same serial order, bit for bit; on CUDA within the float32 round-off growth
+    bound of ``test_overflow_rollback_reproduces_large_capacity_run``, 1e-5 m), and a solver created after it is
+    not switched to the slow mode: its contact kernel is the ordinary one."""
+    if device == "cpu" and not _cpu_backend():
+        pytest.skip("no CPU compiler in this Warp build")
+    a = _bed(device, deterministic=True)
+    b = _bed(device)
+    assert a[2]._contact_kernel is not b[2]._contact_kernel
+    assert b[2]._contact_kernel.module.options.get("deterministic") != wp.DeterministicMode.RUN_TO_RUN
+    assert a[2]._contact_kernel.module.options.get("deterministic") == wp.DeterministicMode.RUN_TO_RUN
+    if device == "cpu":
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    else:
+        assert np.abs(a[0] - b[0]).max() < 1e-5
+
+
 def test_cuda_deterministic_mode_repeatable(device):
     """With ``deterministic=True`` two CUDA runs are bit-identical (sorted reductions replace the order-dependent
     float atomics of the pair forces)."""

@@ -119,7 +119,7 @@ def _settle(
     f0 = solver.diagnostics.narrow_failures
     while True:
         solver.simulate(state, chunk)
-        e = energies(solver.model, state)
+        e = energies(solver.model, state, solver.deterministic)
         ke = e["kinetic_translational"] + e["kinetic_rotational"]
         pe = max(e["potential"], 1e-300)
         ratio = ke / pe
