@@ -283,15 +283,22 @@ class Solver:
         scratch), ``pairs`` (pair list and remap), ``contacts`` (per-slot arrays), ``snapshot`` (rollback copies,
         0 when they live on the host)."""
 
+        def flat(v):
+            # arrays held directly, in dicts, or in (nested) lists and tuples such as the scan scratch levels
+            if isinstance(v, dict):
+                v = list(v.values())
+            if isinstance(v, (list, tuple)):
+                for u in v:
+                    yield from flat(u)
+            elif isinstance(v, wp.array):
+                yield v
+
         def owned(obj, seen):
             total = 0
-            for v in vars(obj).values():
-                items = v.values() if isinstance(v, dict) else v if isinstance(v, (list, tuple)) else [v]
-                for a in items:
-                    if isinstance(a, wp.array) and a.deleter is not None and id(a) not in seen:
-                        if a.device == wp.get_device(self.device):
-                            seen.add(id(a))
-                            total += a.capacity
+            for a in flat(list(vars(obj).values())):
+                if a.deleter is not None and id(a) not in seen and a.device == wp.get_device(self.device):
+                    seen.add(id(a))
+                    total += a.capacity
             return total
 
         seen: set[int] = set()
