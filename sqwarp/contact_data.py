@@ -88,10 +88,6 @@ class ContactData:
         """The scratch buffer as float32 (shape (capacity,)); free between steps, overwritten by a rebuild."""
         return self._views[wp.float32]
 
-    def nbytes(self) -> int:
-        """Device bytes held by the per-slot arrays (scratch included)."""
-        return sum(a.capacity for a in self.arrays().values()) + self._scratch.capacity
-
     def arrays(self) -> dict[str, wp.array]:
         """Every per-slot array by name."""
         names = "status normal overlap point_a point_b radii info normal_force".split() + list(PERSISTENT)
