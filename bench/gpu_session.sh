@@ -16,7 +16,11 @@ mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$OUT/gpu.txt" 2>&1
 case "$1" in
   tests)
-    python3 -m pytest -q -p no:cacheprovider --device cuda -x ${2:-} 2>&1 | tail -40 | tee "$OUT/pytest_cuda.log"
+    # the whole log and a JUnit XML go to $OUT, so a call cut short by its time limit still tells which test failed
+    # and why (pass a time budget below the call's limit: TEST_TIMEOUT seconds)
+    timeout ${TEST_TIMEOUT:-540} python3 -m pytest -q -rfE -p no:cacheprovider --device cuda \
+      --junitxml "$OUT/junit_cuda.xml" ${2:-} > "$OUT/pytest_cuda.log" 2>&1
+    tail -30 "$OUT/pytest_cuda.log"
     ;;
   bench)
     python3 bench/throughput.py --device cuda:0 --n 10000 100000 --shapes A1-B2 A1-B5 A3-B2 --steps 500 \
