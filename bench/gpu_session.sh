@@ -16,11 +16,17 @@ mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$OUT/gpu.txt" 2>&1
 case "$1" in
   tests)
-    # the whole log and a JUnit XML go to $OUT, so a call cut short by its time limit still tells which test failed
-    # and why (pass a time budget below the call's limit: TEST_TIMEOUT seconds)
-    timeout ${TEST_TIMEOUT:-540} python3 -m pytest -q -rfE -p no:cacheprovider --device cuda \
-      --junitxml "$OUT/junit_cuda.xml" ${2:-} > "$OUT/pytest_cuda.log" 2>&1
-    tail -30 "$OUT/pytest_cuda.log"
+    # one pytest per test file, each with its own full log (tracebacks included) in $OUT, within a time budget
+    # below the call's limit (TEST_TIMEOUT seconds), so a call cut short still tells which test failed and why
+    end=$(( $(date +%s) + ${TEST_TIMEOUT:-540} ))
+    for f in ${2:-tests/test_*.py}; do
+      left=$(( end - $(date +%s) ))
+      [ $left -le 5 ] && { echo "out of time before $f" | tee -a "$OUT/pytest_cuda.log"; break; }
+      log="$OUT/pytest_$(basename $f .py).log"
+      timeout $left python3 -m pytest -q -rfE --tb=short -p no:cacheprovider --device cuda $f > "$log" 2>&1
+      echo "$f: $(tail -1 "$log")" | tee -a "$OUT/pytest_cuda.log"
+    done
+    ( cd "$OUT" && tar czf pytest_logs.tgz pytest_test_*.log && rm -f pytest_test_*.log )
     ;;
   bench)
     python3 bench/throughput.py --device cuda:0 --n 10000 100000 --shapes A1-B2 A1-B5 A3-B2 --steps 500 \
