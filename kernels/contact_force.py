@@ -207,6 +207,63 @@ def pair_contact_force(
     return fn, xi, es
 
 
+@wp.func
+def slot_contact_law(
+    p: int,
+    status: int,
+    n: wp.vec3,
+    delta: float,
+    c: wp.vec3,
+    rr: wp.vec2,
+    pair_i: wp.array(dtype=wp.int32),
+    pair_j: wp.array(dtype=wp.int32),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    w: wp.array(dtype=wp.vec3),
+    mass: wp.array(dtype=float),
+    equivalent_radius: wp.array(dtype=float),
+    law: ContactLaw,
+    dt: float,
+    hist_xi: wp.array(dtype=wp.vec3),
+    hist_es: wp.array(dtype=float),
+    f: wp.array(dtype=wp.vec3),
+    torque: wp.array(dtype=wp.vec3),
+    dissipated: wp.array(dtype=wp.float64),
+    normal_force: wp.array(dtype=float),
+):
+    """The contact-law stage of pair-list slot ``p`` given its geometry (shared by the two-kernel path and the
+    fused kernel): a touching pair (``status`` 1) gets :func:`pair_contact_force` and stores its new tangential
+    history and normal force; any other slot has its history and normal force cleared."""
+    if status != STATUS_CONTACT:
+        hist_xi[p] = wp.vec3(0.0)
+        hist_es[p] = 0.0
+        normal_force[p] = 0.0
+        return
+    fn, xi, es = pair_contact_force(
+        pair_i[p],
+        pair_j[p],
+        n,
+        delta,
+        c,
+        rr,
+        x,
+        v,
+        w,
+        mass,
+        equivalent_radius,
+        law,
+        dt,
+        hist_xi[p],
+        hist_es[p],
+        f,
+        torque,
+        dissipated,
+    )
+    hist_xi[p] = xi
+    hist_es[p] = es
+    normal_force[p] = fn
+
+
 _PAIR_FORCE_KERNELS: dict = {}
 
 
@@ -244,19 +301,16 @@ def make_pair_forces_kernel(deterministic: bool = False):
         p = wp.tid()
         if p >= wp.min(pair_count[0], pair_i.shape[0]):
             return
-        if status[p] != STATUS_CONTACT:
-            hist_xi[p] = wp.vec3(0.0)
-            hist_es[p] = 0.0
-            normal_force[p] = 0.0
-            return
         c = 0.5 * (point_a[p] + point_b[p])
-        fn, xi, es = pair_contact_force(
-            pair_i[p],
-            pair_j[p],
+        slot_contact_law(
+            p,
+            status[p],
             normal[p],
             overlap[p],
             c,
             radii[p],
+            pair_i,
+            pair_j,
             x,
             v,
             w,
@@ -264,15 +318,13 @@ def make_pair_forces_kernel(deterministic: bool = False):
             equivalent_radius,
             law,
             dt,
-            hist_xi[p],
-            hist_es[p],
+            hist_xi,
+            hist_es,
             f,
             torque,
             dissipated,
+            normal_force,
         )
-        hist_xi[p] = xi
-        hist_es[p] = es
-        normal_force[p] = fn
 
     _PAIR_FORCE_KERNELS[deterministic] = pair_forces
     return pair_forces

@@ -5,7 +5,7 @@ The two-kernel path (``narrowphase.py`` then ``contact_force.pair_forces``) stor
 contact points, curvature radii and iteration counts, and reads them back in the next launch. The step itself
 needs them only in registers, so the solver's default path runs this kernel instead: one launch per step less,
 about 40 bytes per pair-list slot less memory (normal, both points, packed flags), and less memory traffic.
-Both paths call the same device functions (``make_pair_geometry`` and ``pair_contact_force``), so they give the
+Both paths call the same device functions (``make_pair_geometry`` and ``slot_contact_law``), so they give the
 same forces; the full geometry stays available on demand (``Solver.contact_geometry``) and for the tests.
 
 Per slot this kernel writes ``status``, ``overlap``, ``radii`` (for the elastic-energy ledger, evaluated on
@@ -13,7 +13,7 @@ demand), ``normal_force`` and the persistent warm starts and tangential history.
 """
 
 import warp as wp
-from sqwarp.kernels.contact_force import ContactLaw, pair_contact_force
+from sqwarp.kernels.contact_force import ContactLaw, slot_contact_law
 from sqwarp.kernels.integrate import deterministic_options
 from sqwarp.kernels.narrowphase import STATUS_CONTACT, NarrowphaseSettings, make_pair_geometry
 
@@ -85,19 +85,17 @@ def make_contact_kernel(
         )
         status[p] = st
         overlap[p] = ov
-        if st != STATUS_CONTACT:
-            hist_xi[p] = wp.vec3(0.0)
-            hist_es[p] = 0.0
-            normal_force[p] = 0.0
-            return
-        radii[p] = rr
-        fn, xi, es = pair_contact_force(
-            pair_i[p],
-            pair_j[p],
+        if st == STATUS_CONTACT:
+            radii[p] = rr  # for the elastic-energy ledger, evaluated on demand
+        slot_contact_law(
+            p,
+            st,
             n,
             ov,
             0.5 * (pa + pb),
             rr,
+            pair_i,
+            pair_j,
             x,
             v,
             w,
@@ -105,15 +103,13 @@ def make_contact_kernel(
             equivalent_radius,
             law,
             dt,
-            hist_xi[p],
-            hist_es[p],
+            hist_xi,
+            hist_es,
             f,
             torque,
             dissipated,
+            normal_force,
         )
-        hist_xi[p] = xi
-        hist_es[p] = es
-        normal_force[p] = fn
 
     _KERNELS[key] = contact_step
     return contact_step
