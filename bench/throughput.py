@@ -100,6 +100,7 @@ def run_case(
     precision: str = "float32",
     fused: bool = True,
     deterministic: bool = False,
+    profile_steps: int = 0,
 ) -> dict:
     A, B = parse_shape(tag)
     dev = wp.get_device(device)
@@ -137,6 +138,7 @@ def run_case(
         wp.synchronize_device(device)
         mem = int(wp.get_mempool_used_mem_current(dev)) - mem0
     parts = solver.memory_report(state)
+    prof = profile(solver, state, profile_steps) if profile_steps and dev.is_cuda else None
     return {
         "case": tag,
         "device": device,
@@ -164,8 +166,42 @@ def run_case(
         "contact_path": "fused" if fused else "two-kernel",
         "deterministic": deterministic,
         "pair_list_capacity_per_particle": solver.pairs.capacity / n,
+        "profile": prof,
         "host": platform.node(),
     }
+
+
+def profile(solver, state, steps: int) -> dict:
+    """GPU time per step of each kernel, memcpy and memset over ``steps`` uncaptured steps (Warp's activity
+    timing: CUDA events around each launch; a graph replay would be one opaque activity). Returns
+    ``{"steps", "gpu_us_per_step", "activities": {name: {"us_per_step", "launches_per_step", "fraction"}}}``,
+    most expensive first. The steps advance ``state`` (taken after the timed steps, so the figures are not
+    affected); uncaptured steps also pay host launch costs that the graph removes, so ``gpu_us_per_step`` sums GPU
+    activity only and is comparable with the captured step's wall time."""
+    use_graph = solver.use_graph
+    solver.use_graph = False
+    wp.synchronize_device(solver.device)
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
+    try:
+        solver.simulate(state, steps)
+    finally:
+        results = wp.timing_end()
+        solver.use_graph = use_graph
+    agg: dict[str, list[float]] = {}
+    for r in results:
+        a = agg.setdefault(r.name, [0.0, 0])
+        a[0] += r.elapsed
+        a[1] += 1
+    total_ms = sum(a[0] for a in agg.values())
+    acts = {
+        name: {
+            "us_per_step": 1e3 * ms / steps,
+            "launches_per_step": cnt / steps,
+            "fraction": ms / total_ms if total_ms else 0.0,
+        }
+        for name, (ms, cnt) in sorted(agg.items(), key=lambda kv: -kv[1][0])
+    }
+    return {"steps": steps, "gpu_us_per_step": 1e3 * total_ms / steps, "activities": acts}
 
 
 def time_example_dem(path: str | None, device: str, frames: int = 60) -> dict:
@@ -215,6 +251,9 @@ def main() -> None:
     ap.add_argument("--deterministic", action="store_true", help="bitwise repeatable GPU mode (its cost)")
     ap.add_argument("--two-kernel", action="store_true", help="narrow phase and contact law as two kernels")
     ap.add_argument("--precision", choices=("float32", "float64"), default="float32", help="narrow-phase solve")
+    ap.add_argument(
+        "--profile", type=int, default=0, metavar="STEPS", help="also time each kernel over STEPS uncaptured steps"
+    )
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     ap.add_argument(
         "--baseline",
@@ -248,6 +287,7 @@ def main() -> None:
                 args.precision,
                 not args.two_kernel,
                 args.deterministic,
+                args.profile,
             )
             if base is not None:
                 r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
@@ -264,6 +304,12 @@ def main() -> None:
                 f"iters={r['mean_newton_iterations_per_contact']:.2f}  fail={r['failure_rate']:.1e}",
                 flush=True,
             )
+            if r["profile"]:
+                pr = r["profile"]
+                print(f"    profile over {pr['steps']} uncaptured steps: {pr['gpu_us_per_step']:.1f} us GPU/step")
+                for name, a in list(pr["activities"].items())[:12]:
+                    per, frac = a["launches_per_step"], a["fraction"]
+                    print(f"    {a['us_per_step']:8.2f} us {per:6.2f}/step {frac:6.1%}  {name}")
 
 
 if __name__ == "__main__":
