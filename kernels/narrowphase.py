@@ -326,8 +326,9 @@ def make_pair_geometry(
     (which stores every output) and the fused contact kernel (``contact_step.py``, which uses them at once).
 
     Returns ``(status, normal, overlap, point_a, point_b, radii, info)`` in float32: ``status`` 1 if touching;
-    ``overlap`` the overlap if touching, else ``min(delta, 0)`` (0 for pairs rejected by the filters, whose other
-    outputs are then zero); ``info`` the packed flags and iterations (see ``INFO_ITER_SHIFT``)."""
+    ``overlap`` the overlap if touching, else ``min(delta, 0)``, or 0 for pairs rejected by the filters or by the
+    first solve (A's deepest point outside B: B's solve is skipped), whose other outputs are then zero; ``info``
+    the packed flags and iterations (see ``INFO_ITER_SHIFT``)."""
     settings = settings or NarrowphaseSettings()
     key = (exponents, settings, precision)
     if key in _GEOMETRY:
@@ -390,16 +391,26 @@ def make_pair_geometry(
         # A's body frame -> B's body frame: z = M y + t
         M = wp.transpose(RB) * RA
         t = -(wp.transpose(RB) * D)
+        # warm_flag: bit 0 set if warm_a is a converged solution, bit 1 the same for warm_b
         wf = warm_flag[p]
-        ya, ca, ita, fa_, fba = deepest(vec3(warm_a[p]), wf, sA, eA, rA, sB, eB, rB, M, t)
+        ya, ca, ita, fa_, fba = deepest(vec3(warm_a[p]), wf & 1, sA, eA, rA, sB, eB, rB, M, t)
+        warm_a[p] = wp.vec3(ya)
+        if fa_ >= scalar(1.0):
+            # A's deepest point lies outside B: the pair is apart whatever B's solve gives (touching needs
+            # N_B(y_A) < 1), so B's solve is skipped (in a dense pack 20-70 % of the filtered pairs are apart, each
+            # costing a solve). warm_b keeps its last solution, still a point of B's surface.
+            warm_flag[p] = ca | (wf & 2)
+            if fba > 0:
+                wp.atomic_add(stats, STAT_FALLBACKS, 1)
+            inf0 = (FLAG_FALLBACK * fba) | (ita << INFO_ITER_SHIFT)
+            return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), inf0
         # B's body frame -> A's body frame
         M2 = wp.transpose(M)
         t2 = wp.transpose(RA) * D
-        yb, cb, itb, fb_, fbb = deepest(vec3(warm_b[p]), wf, sB, eB, rB, sA, eA, rA, M2, t2)
-        warm_a[p] = wp.vec3(ya)
+        yb, cb, itb, fb_, fbb = deepest(vec3(warm_b[p]), (wf >> 1) & 1, sB, eB, rB, sA, eA, rA, M2, t2)
         warm_b[p] = wp.vec3(yb)
         conv = ca * cb
-        warm_flag[p] = conv
+        warm_flag[p] = ca | (cb << 1)
         NA, gA, HA = spec.gauge_hess(ya, sA, eA)
         NB, gB, HB = spec.gauge_hess(yb, sB, eB)
         na = RA * wp.normalize(gA)

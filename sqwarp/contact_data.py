@@ -22,8 +22,9 @@ class ContactData:
     :meth:`flags_numpy` and :meth:`iterations_numpy`).
     Contact law output: ``normal_force`` [N] (the elastic energy is evaluated on demand,
     ``Solver.pair_elastic_energy``).
-    Persistent: ``warm_a``/``warm_b`` (last deepest points in each body's frame [m]), ``warm_flag`` (1 if they
-    converged), ``hist_xi`` (tangential spring displacement, world frame [m]), ``hist_es`` (its energy [J]).
+    Persistent: ``warm_a``/``warm_b`` (last deepest points in each body's frame [m]), ``warm_flag`` (bit 0:
+    warm_a is a converged solution, bit 1: warm_b is), ``hist_xi`` (tangential spring displacement, world frame
+    [m]), ``hist_es`` (its energy [J]).
     ``stats`` (int32, 4): failures after fallback, fallbacks run, (reserved), (reserved), cumulative until reset.
     """
 
