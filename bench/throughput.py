@@ -47,6 +47,7 @@ def build_case(
     precision: str = "float32",
     fused: bool = True,
     deterministic: bool = False,
+    pair_filter: str = "auto",
 ):
     """A model, state and solver for ``n`` particles on a lattice in a box (floor + 4 side walls)."""
     from sqwarp.model import Material, Model
@@ -86,6 +87,7 @@ def build_case(
         precision=precision,
         fused=fused,
         deterministic=deterministic,
+        pair_filter=pair_filter,
     )
     return model, state, solver
 
@@ -101,6 +103,7 @@ def run_case(
     fused: bool = True,
     deterministic: bool = False,
     profile_steps: int = 0,
+    pair_filter: str = "auto",
 ) -> dict:
     A, B = parse_shape(tag)
     dev = wp.get_device(device)
@@ -108,7 +111,15 @@ def run_case(
     wp.synchronize_device(device)
     mem0 = int(wp.get_mempool_used_mem_current(dev)) if dev.is_cuda and wp.is_mempool_enabled(dev) else None
     model, state, solver = build_case(
-        A, B, n, device, snapshot=snapshot, precision=precision, fused=fused, deterministic=deterministic
+        A,
+        B,
+        n,
+        device,
+        snapshot=snapshot,
+        precision=precision,
+        fused=fused,
+        deterministic=deterministic,
+        pair_filter=pair_filter,
     )
     t0 = time.perf_counter()
     solver.simulate(state, settle_steps)  # settling (includes compilation and the first graph capture)
@@ -165,6 +176,7 @@ def run_case(
         "snapshot": snapshot,
         "contact_path": "fused" if fused else "two-kernel",
         "deterministic": deterministic,
+        "pair_filter": solver.pair_filter,
         "pair_list_capacity_per_particle": solver.pairs.capacity / n,
         "profile": prof,
         "host": platform.node(),
@@ -251,6 +263,7 @@ def main() -> None:
     ap.add_argument("--deterministic", action="store_true", help="bitwise repeatable GPU mode (its cost)")
     ap.add_argument("--two-kernel", action="store_true", help="narrow phase and contact law as two kernels")
     ap.add_argument("--precision", choices=("float32", "float64"), default="float32", help="narrow-phase solve")
+    ap.add_argument("--pair-filter", choices=("auto", "sphere", "box"), default="auto", help="pair-list filter")
     ap.add_argument(
         "--profile", type=int, default=0, metavar="STEPS", help="also time each kernel over STEPS uncaptured steps"
     )
@@ -288,12 +301,14 @@ def main() -> None:
                 not args.two_kernel,
                 args.deterministic,
                 args.profile,
+                args.pair_filter,
             )
             if base is not None:
                 r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
                 r["ratio_to_example_dem"] = r["particle_steps_per_s"] / base["particle_steps_per_s"]
             rows.append(r)
             suffix = ("_hostsnap" if args.snapshot == "host" else "") + ("_np64" if args.precision == "float64" else "")
+            suffix += "" if args.pair_filter == "auto" else f"_{args.pair_filter}"
             suffix += ("_twokernel" if args.two_kernel else "") + ("_deterministic" if args.deterministic else "")
             name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}{suffix}.json"
             with open(os.path.join(args.out, name), "w") as fh:

@@ -22,7 +22,10 @@ new slot the slot of the same ``(i, j)`` in the previous list, or -1 (DEM-Engine
 ``(i, j)``); :func:`launch_gather_pair_data` applies it.
 
 Also :func:`obb_overlap`, a separating-axis test for two oriented boxes (the superquadrics' bounding boxes),
-for narrow-phase culling.
+for narrow-phase culling, and, optionally, in the build itself (:func:`make_pair_kernels` with ``box=True``):
+a pair must then also have overlapping bounding boxes, each inflated by ``skin / 2``, and the rebuild trigger
+bounds the motion of every surface point, rotation included (:func:`launch_check_motion`). For elongated bodies
+that keeps about half the pairs of the sphere test (A = 3: 6.5 instead of 11.3 per particle in a settled bed).
 """
 
 from __future__ import annotations
@@ -177,44 +180,6 @@ _QUERY_MARGIN = wp.constant(1.0e-5)
 
 
 @wp.kernel
-def count_pairs_kernel(
-    sorted_ids: wp.array(dtype=wp.int32),
-    cell_start: wp.array(dtype=wp.int32),
-    cell_count: wp.array(dtype=wp.int32),
-    dims: int,
-    inv_w: float,
-    x: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=wp.float32),
-    r_max: float,
-    skin: float,
-    # outputs
-    counts: wp.array(dtype=wp.int32),
-):
-    """counts[i] = number of j > i with |x_j - x_i| < r_i + r_j + skin."""
-    # Cell-ordered threads: neighbouring threads read neighbouring cells.
-    i = sorted_ids[wp.tid()]
-    xi = x[i]
-    ri = radius[i]
-    q = (ri + r_max + skin) * (1.0 + _QUERY_MARGIN)
-    lo = _cell_of(xi - wp.vec3(q, q, q), inv_w)
-    hi = _cell_range_hi(lo, _cell_of(xi + wp.vec3(q, q, q), inv_w))
-    c = int(0)  # noqa: UP018 (a dynamic Warp variable, mutated in the loop)
-    for gx in range(lo[0], hi[0] + 1):
-        for gy in range(lo[1], hi[1] + 1):
-            for gz in range(lo[2], hi[2] + 1):
-                h = _cell_hash(gx, gy, gz, dims)
-                s = cell_start[h]
-                for k in range(s, s + cell_count[h]):
-                    j = sorted_ids[k]
-                    # Cells alias (modulo table): the distance test is what decides.
-                    if j > i:
-                        cut = ri + radius[j] + skin
-                        if wp.length_sq(x[j] - xi) < cut * cut:
-                            c += 1
-    counts[i] = c
-
-
-@wp.kernel
 def finalize_count_kernel(
     row_start: wp.array(dtype=wp.int32),
     counts: wp.array(dtype=wp.int32),
@@ -236,61 +201,139 @@ def finalize_count_kernel(
     rebuild_count[0] = rebuild_count[0] + 1
 
 
-@wp.kernel
-def fill_pairs_kernel(
-    sorted_ids: wp.array(dtype=wp.int32),
-    cell_start: wp.array(dtype=wp.int32),
-    cell_count: wp.array(dtype=wp.int32),
-    dims: int,
-    inv_w: float,
-    x: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=wp.float32),
-    r_max: float,
-    skin: float,
-    row_start: wp.array(dtype=wp.int32),
-    counts: wp.array(dtype=wp.int32),
-    capacity: int,
-    # outputs
-    pair_i: wp.array(dtype=wp.int32),
-    pair_j: wp.array(dtype=wp.int32),
-):
-    """Writes row i into slots row_start[i] ... row_start[i] + counts[i] - 1 (those below capacity), j
-    ascending within the row."""
-    i = sorted_ids[wp.tid()]
-    xi = x[i]
-    ri = radius[i]
-    start = row_start[i]
-    end = wp.min(start + counts[i], capacity)
-    q = (ri + r_max + skin) * (1.0 + _QUERY_MARGIN)
-    lo = _cell_of(xi - wp.vec3(q, q, q), inv_w)
-    hi = _cell_range_hi(lo, _cell_of(xi + wp.vec3(q, q, q), inv_w))
-    n = start
-    for gx in range(lo[0], hi[0] + 1):
-        for gy in range(lo[1], hi[1] + 1):
-            for gz in range(lo[2], hi[2] + 1):
-                h = _cell_hash(gx, gy, gz, dims)
-                s = cell_start[h]
-                for k in range(s, s + cell_count[h]):
-                    j = sorted_ids[k]
-                    if j > i:
-                        cut = ri + radius[j] + skin
-                        if wp.length_sq(x[j] - xi) < cut * cut:
-                            if n < end:
-                                pair_i[n] = i
-                                pair_j[n] = j
-                            n += 1
-    # Insertion sort of the row: the order within a cell is that of the atomic counters, a sorted row makes
-    # the list identical across runs and devices and lets the remap binary-search it. Rows are short (tens).
-    for a in range(start + 1, end):
-        v = pair_j[a]
-        b = a - 1
-        while b >= start:
-            w = pair_j[b]
-            if w <= v:
-                break
-            pair_j[b + 1] = w
-            b -= 1
-        pair_j[b + 1] = v
+_PAIR_KERNELS: dict = {}
+
+
+def make_pair_kernels(box: bool) -> tuple:
+    """The ``(count, fill)`` kernels of the pair build. ``box=False``: a pair is ``|x_j - x_i| < r_i + r_j +
+    skin``. ``box=True``: additionally the particles' bounding boxes, each inflated by ``skin / 2`` on every
+    side, overlap (:func:`obb_overlap`); such a list stays complete while no surface point of any particle has
+    moved more than ``skin / 2`` (:func:`launch_check_motion`), which for elongated bodies keeps far fewer pairs
+    than the bounding spheres (whose volume is 4.7 times the box's at A = 3). Both take the same arguments
+    (``q`` and ``semi_axes`` are not read by the sphere variant). Cached."""
+    if bool(box) in _PAIR_KERNELS:
+        return _PAIR_KERNELS[bool(box)]
+    BOX = bool(box)
+
+    @wp.func
+    def is_pair(
+        i: int,
+        j: int,
+        xi: wp.vec3,
+        ri: float,
+        x: wp.array(dtype=wp.vec3),
+        radius: wp.array(dtype=wp.float32),
+        q: wp.array(dtype=wp.quat),
+        semi_axes: wp.array(dtype=wp.vec3),
+        skin: float,
+    ) -> int:
+        cut = ri + radius[j] + skin
+        if wp.length_sq(x[j] - xi) >= cut * cut:
+            return 0
+        if wp.static(BOX):
+            s = wp.vec3(0.5 * skin)
+            return obb_overlap(xi, q[i], semi_axes[i] + s, x[j], q[j], semi_axes[j] + s)
+        return 1
+
+    @wp.kernel(enable_backward=False)
+    def count_pairs(
+        sorted_ids: wp.array(dtype=wp.int32),
+        cell_start: wp.array(dtype=wp.int32),
+        cell_count: wp.array(dtype=wp.int32),
+        dims: int,
+        inv_w: float,
+        x: wp.array(dtype=wp.vec3),
+        radius: wp.array(dtype=wp.float32),
+        q: wp.array(dtype=wp.quat),
+        semi_axes: wp.array(dtype=wp.vec3),
+        r_max: float,
+        skin: float,
+        # outputs
+        counts: wp.array(dtype=wp.int32),
+    ):
+        """counts[i] = number of j > i that form a pair with i (see :func:`make_pair_kernels`)."""
+        # Cell-ordered threads: neighbouring threads read neighbouring cells.
+        i = sorted_ids[wp.tid()]
+        xi = x[i]
+        ri = radius[i]
+        qr = (ri + r_max + skin) * (1.0 + _QUERY_MARGIN)
+        lo = _cell_of(xi - wp.vec3(qr, qr, qr), inv_w)
+        hi = _cell_range_hi(lo, _cell_of(xi + wp.vec3(qr, qr, qr), inv_w))
+        c = int(0)  # noqa: UP018 (a dynamic Warp variable, mutated in the loop)
+        for gx in range(lo[0], hi[0] + 1):
+            for gy in range(lo[1], hi[1] + 1):
+                for gz in range(lo[2], hi[2] + 1):
+                    h = _cell_hash(gx, gy, gz, dims)
+                    s = cell_start[h]
+                    for k in range(s, s + cell_count[h]):
+                        j = sorted_ids[k]
+                        # Cells alias (modulo table): the distance test is what decides.
+                        if j > i:
+                            c += is_pair(i, j, xi, ri, x, radius, q, semi_axes, skin)
+        counts[i] = c
+
+    @wp.kernel(enable_backward=False)
+    def fill_pairs(
+        sorted_ids: wp.array(dtype=wp.int32),
+        cell_start: wp.array(dtype=wp.int32),
+        cell_count: wp.array(dtype=wp.int32),
+        dims: int,
+        inv_w: float,
+        x: wp.array(dtype=wp.vec3),
+        radius: wp.array(dtype=wp.float32),
+        q: wp.array(dtype=wp.quat),
+        semi_axes: wp.array(dtype=wp.vec3),
+        r_max: float,
+        skin: float,
+        row_start: wp.array(dtype=wp.int32),
+        counts: wp.array(dtype=wp.int32),
+        capacity: int,
+        # outputs
+        pair_i: wp.array(dtype=wp.int32),
+        pair_j: wp.array(dtype=wp.int32),
+    ):
+        """Writes row i into slots row_start[i] ... row_start[i] + counts[i] - 1 (those below capacity), j
+        ascending within the row."""
+        i = sorted_ids[wp.tid()]
+        xi = x[i]
+        ri = radius[i]
+        start = row_start[i]
+        end = wp.min(start + counts[i], capacity)
+        qr = (ri + r_max + skin) * (1.0 + _QUERY_MARGIN)
+        lo = _cell_of(xi - wp.vec3(qr, qr, qr), inv_w)
+        hi = _cell_range_hi(lo, _cell_of(xi + wp.vec3(qr, qr, qr), inv_w))
+        n = start
+        for gx in range(lo[0], hi[0] + 1):
+            for gy in range(lo[1], hi[1] + 1):
+                for gz in range(lo[2], hi[2] + 1):
+                    h = _cell_hash(gx, gy, gz, dims)
+                    s = cell_start[h]
+                    for k in range(s, s + cell_count[h]):
+                        j = sorted_ids[k]
+                        if j > i:
+                            if is_pair(i, j, xi, ri, x, radius, q, semi_axes, skin) != 0:
+                                if n < end:
+                                    pair_i[n] = i
+                                    pair_j[n] = j
+                                n += 1
+        # Insertion sort of the row: the order within a cell is that of the atomic counters, a sorted row makes
+        # the list identical across runs and devices and lets the remap binary-search it. Rows are short (tens).
+        for a in range(start + 1, end):
+            v = pair_j[a]
+            b = a - 1
+            while b >= start:
+                w = pair_j[b]
+                if w <= v:
+                    break
+                pair_j[b + 1] = w
+                b -= 1
+            pair_j[b + 1] = v
+
+    _PAIR_KERNELS[BOX] = (count_pairs, fill_pairs)
+    return count_pairs, fill_pairs
+
+
+count_pairs_kernel, fill_pairs_kernel = make_pair_kernels(False)
 
 
 @wp.kernel
@@ -362,6 +405,27 @@ def check_displacement_kernel(
     """need_rebuild[0] = 1 if some |x_i - x_ref_i| > skin / 2 (plain store: all writers store the same 1)."""
     i = wp.tid()
     if wp.length_sq(x[i] - x_ref[i]) > half_skin * half_skin:
+        need_rebuild[0] = 1
+
+
+@wp.kernel
+def check_motion_kernel(
+    x: wp.array(dtype=wp.vec3),
+    x_ref: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.quat),
+    q_ref: wp.array(dtype=wp.quat),
+    radius: wp.array(dtype=wp.float32),
+    half_skin: float,
+    # outputs
+    need_rebuild: wp.array(dtype=wp.int32),
+):
+    """need_rebuild[0] = 1 if some surface point may have moved more than skin / 2: a body point at distance
+    <= r (the bounding radius) from the centre moves at most |x - x_ref| + 2 r sin(theta / 2) under a
+    translation and a rotation by theta, and sin(theta / 2) = |vector part of conj(q_ref) q| (either sign of q)."""
+    i = wp.tid()
+    dq = wp.mul(wp.quat_inverse(q_ref[i]), q[i])
+    s = wp.length(wp.vec3(dq[0], dq[1], dq[2]))
+    if wp.length(x[i] - x_ref[i]) + 2.0 * radius[i] * s > half_skin:
         need_rebuild[0] = 1
 
 
@@ -505,6 +569,24 @@ class CellGrid:
         return [self.sorted_ids, self.cell_start, self.cell_count, self.dims, 1.0 / self.cell_width]
 
 
+_EMPTY: dict = {}
+
+
+def _box_args(x: wp.array, q: wp.array | None, semi_axes: wp.array | None) -> tuple[bool, list]:
+    # the box variant needs orientations and semi-axes; the sphere variant gets empty arrays it never reads
+    # (made once per device: nothing is created while a graph is being captured after the first build)
+    if (q is None) != (semi_axes is None):
+        raise ValueError("the box filter needs both q and semi_axes")
+    if q is None:
+        key = str(x.device)
+        if key not in _EMPTY:
+            _EMPTY[key] = [wp.empty(0, dtype=wp.quat, device=x.device), wp.empty(0, dtype=wp.vec3, device=x.device)]
+        return False, _EMPTY[key]
+    if q.shape[0] != x.shape[0] or semi_axes.shape[0] != x.shape[0]:
+        raise ValueError(f"expected {x.shape[0]} orientations and semi-axes, got {q.shape}, {semi_axes.shape}")
+    return True, [q, semi_axes]
+
+
 def launch_count_pairs(
     grid: CellGrid,
     x: wp.array,
@@ -512,6 +594,8 @@ def launch_count_pairs(
     r_max: float,
     skin: float,
     counts: wp.array,
+    q: wp.array | None = None,
+    semi_axes: wp.array | None = None,
 ) -> None:
     """Per-row pair counts (grid must be built on ``x`` with cell width >= ``2 r_max + skin``).
 
@@ -522,13 +606,16 @@ def launch_count_pairs(
         r_max: Upper bound of ``bounding_radius`` [m] (sets the query radius; baked into a captured graph).
         skin: Verlet skin [m].
         counts: Output, int32, shape (N,).
+        q, semi_axes: Orientations (quat, (N,)) and semi-axes [m] (vec3, (N,)): given, pairs must also pass
+            the inflated box test (:func:`make_pair_kernels`).
     """
     if 2.0 * r_max + skin > grid.cell_width * (1.0 + 1.0e-6):
         raise ValueError(f"cell width {grid.cell_width} < 2 r_max + skin = {2.0 * r_max + skin}")
+    box, extra = _box_args(x, q, semi_axes)
     wp.launch(
-        count_pairs_kernel,
+        make_pair_kernels(box)[0],
         dim=x.shape[0],
-        inputs=[*grid.query_args(), x, bounding_radius, float(r_max), float(skin)],
+        inputs=[*grid.query_args(), x, bounding_radius, *extra, float(r_max), float(skin)],
         outputs=[counts],
         device=x.device,
     )
@@ -563,15 +650,20 @@ def launch_fill_pairs(
     counts: wp.array,
     pair_i: wp.array,
     pair_j: wp.array,
+    q: wp.array | None = None,
+    semi_axes: wp.array | None = None,
 ) -> None:
-    """Writes the pairs (row-major in i, j ascending) into ``pair_i`` / ``pair_j`` (int32, (capacity,))."""
+    """Writes the pairs (row-major in i, j ascending) into ``pair_i`` / ``pair_j`` (int32, (capacity,));
+    ``q``/``semi_axes`` as for :func:`launch_count_pairs`."""
+    box, extra = _box_args(x, q, semi_axes)
     wp.launch(
-        fill_pairs_kernel,
+        make_pair_kernels(box)[1],
         dim=x.shape[0],
         inputs=[
             *grid.query_args(),
             x,
             bounding_radius,
+            *extra,
             float(r_max),
             float(skin),
             row_start,
@@ -648,6 +740,27 @@ def launch_check_displacement(x: wp.array, x_ref: wp.array, half_skin: float, ne
     )
 
 
+def launch_check_motion(
+    x: wp.array,
+    x_ref: wp.array,
+    q: wp.array,
+    q_ref: wp.array,
+    bounding_radius: wp.array,
+    half_skin: float,
+    need_rebuild: wp.array,
+) -> None:
+    """Sets ``need_rebuild[0] = 1`` if any surface point may have moved more than ``half_skin`` [m] since
+    ``x_ref``/``q_ref`` (translation plus rotation, :func:`check_motion_kernel`): the rebuild trigger of a list
+    built with the box filter. The caller zeroes ``need_rebuild`` first."""
+    wp.launch(
+        check_motion_kernel,
+        dim=x.shape[0],
+        inputs=[x, x_ref, q, q_ref, bounding_radius, float(half_skin)],
+        outputs=[need_rebuild],
+        device=x.device,
+    )
+
+
 __all__ = [
     "OBB_EPS",
     "CellGrid",
@@ -655,6 +768,7 @@ __all__ = [
     "scatter_cells_kernel",
     "add_tile_offsets_kernel",
     "check_displacement_kernel",
+    "check_motion_kernel",
     "count_pairs_kernel",
     "fill_pairs_kernel",
     "finalize_count_kernel",
@@ -662,12 +776,14 @@ __all__ = [
     "gather_pair_data_kernel",
     "grid_dims",
     "launch_check_displacement",
+    "launch_check_motion",
     "launch_count_pairs",
     "launch_exclusive_scan",
     "launch_fill_pairs",
     "launch_finalize_count",
     "launch_gather_pair_data",
     "launch_remap_pairs",
+    "make_pair_kernels",
     "obb_overlap",
     "remap_pairs_kernel",
     "scan_scratch",

@@ -220,6 +220,12 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
             "float32",
             "arithmetic of the narrow-phase solve (state and contact arrays stay float32)",
         ),
+        "pair_filter": (
+            _str("auto", "sphere", "box"),
+            "auto",
+            "pair-list filter: bounding spheres, or also inflated bounding boxes (rotation-aware rebuild); "
+            "auto = box for elongated bodies (r^3 / abc > 3.5)",
+        ),
     },
 }
 PARTICLE_KEYS = {"position", "quaternion", "velocity", "angular_velocity", "shape"}

@@ -30,7 +30,8 @@ from sqwarp.kernels.broadphase import gather_pair_data
 
 class PairList:
     """Fixed-capacity list of unordered particle pairs ``(i, j)``, ``i < j``, with
-    ``|x_i - x_j| < r_i + r_j + skin`` at the last build (``r`` = bounding radius).
+    ``|x_i - x_j| < r_i + r_j + skin`` at the last build (``r`` = bounding radius) and, with ``box_filter``,
+    whose bounding boxes inflated by ``skin / 2`` overlap.
 
     Pairs are stored row-major (increasing ``i``, then increasing ``j``); the list is deterministic and the
     same on every device.
@@ -38,11 +39,16 @@ class PairList:
     Args:
         particle_count: Number of particles N.
         capacity: Number of pair slots.
-        skin: Verlet skin [m]; the list stays complete while no particle moves more than ``skin / 2``.
+        skin: Verlet skin [m]; the list stays complete while no particle moves more than ``skin / 2`` (with
+            ``box_filter``: while no surface point does, rotation included).
         device: Warp device.
+        box_filter: also require the inflated bounding boxes to overlap (far fewer pairs for elongated
+            bodies; :meth:`build` and :meth:`check_displacement` then need the orientations).
     """
 
-    def __init__(self, particle_count: int, capacity: int, skin: float, device: str | wp.Device) -> None:
+    def __init__(
+        self, particle_count: int, capacity: int, skin: float, device: str | wp.Device, *, box_filter: bool = False
+    ) -> None:
         if particle_count < 0 or capacity < 1:
             raise ValueError(f"need particle_count >= 0 and capacity >= 1, got {particle_count}, {capacity}")
         if not skin >= 0.0:
@@ -65,6 +71,10 @@ class PairList:
         """First slot of row i (exclusive scan of ``counts``), int32, shape (N,)."""
         self.x_ref = wp.zeros(n, dtype=wp.vec3, device=d)
         """Particle centres at the last build [m], vec3, shape (N,)."""
+        self.box_filter = bool(box_filter)
+        """Pairs must also pass the inflated bounding-box test."""
+        self.q_ref = wp.zeros(n if self.box_filter else 0, dtype=wp.quat, device=d)
+        """Orientations at the last build (box filter only, else empty), quat, shape (N,)."""
         self.pair_count = wp.zeros(1, dtype=wp.int32, device=d)
         """Number of pairs found by the last build (may exceed ``capacity``), int32, shape (1,)."""
         self.valid_count = wp.zeros(1, dtype=wp.int32, device=d)
@@ -97,7 +107,14 @@ class PairList:
 
     # -- device work (launch only, capturable) -------------------------------------------------------------
 
-    def build(self, x: wp.array, bounding_radius: wp.array, r_max: float) -> None:
+    def build(
+        self,
+        x: wp.array,
+        bounding_radius: wp.array,
+        r_max: float,
+        q: wp.array | None = None,
+        semi_axes: wp.array | None = None,
+    ) -> None:
         """Rebuilds the list at positions ``x`` and computes ``remap`` against the previous list.
 
         Launch-only (no host synchronisation, no allocation), so it may be captured in a graph or a
@@ -108,10 +125,16 @@ class PairList:
             x: Particle centres [m], vec3, shape (N,).
             bounding_radius: Bounding-sphere radii [m], float32, shape (N,) (``model.bounding_radius``).
             r_max: Upper bound of ``bounding_radius`` [m].
+            q: Orientations, quat, shape (N,) (box filter only).
+            semi_axes: Semi-axes [m], vec3, shape (N,) (``model.semi_axes``; box filter only).
         """
         n = self.particle_count
         if x.shape[0] != n or bounding_radius.shape[0] != n:
             raise ValueError(f"expected {n} particles, got x {x.shape} and radius {bounding_radius.shape}")
+        if self.box_filter and (q is None or semi_axes is None):
+            raise ValueError("a PairList with box_filter needs q and semi_axes in build()")
+        if not self.box_filter:
+            q = semi_axes = None
         if n == 0:
             return
         wp.copy(self._old_pair_j, self.pair_j)
@@ -121,7 +144,7 @@ class PairList:
         # Cell width >= the largest query radius r_i + r_max + skin: a query visits at most 3 (rarely 4)
         # cells per axis.
         self.grid.build(x, 2.0 * float(r_max) + self.skin)
-        bp.launch_count_pairs(self.grid, x, bounding_radius, r_max, self.skin, self.counts)
+        bp.launch_count_pairs(self.grid, x, bounding_radius, r_max, self.skin, self.counts, q, semi_axes)
         bp.launch_exclusive_scan(self.counts, self.row_start, self._scan_scratch)
         bp.launch_finalize_count(
             self.row_start,
@@ -142,6 +165,8 @@ class PairList:
             self.counts,
             self.pair_i,
             self.pair_j,
+            q,
+            semi_axes,
         )
         bp.launch_remap_pairs(
             self.pair_i,
@@ -154,16 +179,28 @@ class PairList:
             self.remap,
         )
         wp.copy(self.x_ref, x)
+        if self.box_filter:
+            wp.copy(self.q_ref, q)
 
-    def check_displacement(self, x: wp.array) -> None:
-        """Sets ``need_rebuild[0]`` to 1 if some particle moved more than ``skin / 2`` since the last build,
-        else to 0. Launch-only.
+    def check_displacement(
+        self, x: wp.array, q: wp.array | None = None, bounding_radius: wp.array | None = None
+    ) -> None:
+        """Sets ``need_rebuild[0]`` to 1 if some particle moved more than ``skin / 2`` since the last build
+        (with the box filter: if some surface point may have, counting the rotation), else to 0. Launch-only.
 
         Args:
             x: Particle centres [m], vec3, shape (N,).
+            q: Orientations, quat, shape (N,) (box filter only).
+            bounding_radius: Bounding radii [m], float32, shape (N,) (box filter only).
         """
         self.need_rebuild.zero_()
-        if self.particle_count:
+        if not self.particle_count:
+            return
+        if self.box_filter:
+            if q is None or bounding_radius is None:
+                raise ValueError("a PairList with box_filter needs q and bounding_radius in check_displacement()")
+            bp.launch_check_motion(x, self.x_ref, q, self.q_ref, bounding_radius, 0.5 * self.skin, self.need_rebuild)
+        else:
             bp.launch_check_displacement(x, self.x_ref, 0.5 * self.skin, self.need_rebuild)
 
     def persistent_arrays(self) -> list[wp.array]:
@@ -179,7 +216,7 @@ class PairList:
             self.pair_count,
             self.valid_count,
             self.x_ref,
-        ]
+        ] + ([self.q_ref] if self.box_filter else [])
 
     # -- host checks and maintenance ------------------------------------------------------------------------
 

@@ -78,6 +78,22 @@ def _check_finite(
         bad[0] = 1
 
 
+BOX_FILTER_RATIO = 3.5
+"""``pair_filter="auto"`` chooses the box filter when some particle's bounding radius cubed exceeds this times the
+product of its semi-axes, r^3 / (a b c): sphere 1, A = 1/2 2, B = 5 cube 2.7, A = 1/3 3, A = 2 4, A = 3 9."""
+
+
+def auto_pair_filter(model: Model) -> str:
+    """``"box"`` if some particle's ``r^3 / (a b c)`` (bounding radius r, semi-axes a, b, c) exceeds
+    :data:`BOX_FILTER_RATIO`, i.e. its bounding sphere is loose, else ``"sphere"`` (see :class:`Solver`)."""
+    if model.particle_count == 0:
+        return "sphere"
+    abc = model.semi_axes.numpy().astype(np.float64)
+    r = model.bounding_radius.numpy().astype(np.float64)
+    ratio = r**3 / abc.prod(axis=1)
+    return "box" if float(ratio.max()) > BOX_FILTER_RATIO else "sphere"
+
+
 class Solver:
     """Steps a :class:`Model` and a :class:`State` with a fixed time step.
 
@@ -101,6 +117,10 @@ class Solver:
             (kernel variants of their own; other solvers are unaffected; pass the flag to ``energies`` for the
             energy sums). CPU runs are deterministic either way. Measured on an H100: 8.7x slower, and Warp's
             scatter records take about 150 kB per particle.
+        pair_filter: which particle pairs the pair list keeps: ``"sphere"`` (bounding spheres plus the skin
+            overlap), ``"box"`` (and the bounding boxes inflated by half the skin overlap; the rebuild trigger then
+            counts rotation too) or ``"auto"`` (default): ``"box"`` where the bounding spheres are loose
+            (:func:`auto_pair_filter`: elongated bodies), else ``"sphere"``.
     """
 
     def __init__(
@@ -117,6 +137,7 @@ class Solver:
         snapshot: str = "device",
         precision: str = "float32",
         fused: bool = True,
+        pair_filter: str = "auto",
     ) -> None:
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive finite time step [s], got {dt}")
@@ -124,8 +145,12 @@ class Solver:
             raise ValueError(f"snapshot must be 'device' or 'host', got {snapshot!r}")
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {precision!r}")
+        if pair_filter not in ("auto", "sphere", "box"):
+            raise ValueError(f"pair_filter must be 'auto', 'sphere' or 'box', got {pair_filter!r}")
         self.precision = precision
         self.snapshot = snapshot
+        self.pair_filter = auto_pair_filter(model) if pair_filter == "auto" else pair_filter
+        """The resolved pair filter, ``"sphere"`` or ``"box"``."""
         self.model = model
         self.dt = float(dt)
         self.device = model.device
@@ -135,7 +160,7 @@ class Solver:
         self._auto_capacity = capacity is None
         cap = int(capacity) if capacity is not None else max(64, 8 * n)
         self.fused = bool(fused)
-        self.pairs = PairList(n, cap, self.skin, self.device)
+        self.pairs = self._new_pairs(cap)
         self.contacts = ContactData(cap, self.device, geometry=not self.fused)
         self.walls = WallArrays(model.walls, n, self.device)
         self.settings = settings or NarrowphaseSettings()
@@ -201,15 +226,21 @@ class Solver:
         self.model.walls[index].velocity = tuple(float(c) for c in velocity)
 
     # ------------------------------------------------------------------------------------------------- the step
+    def _new_pairs(self, capacity: int) -> PairList:
+        return PairList(
+            self.model.particle_count, capacity, self.skin, self.device, box_filter=self.pair_filter == "box"
+        )
+
     def rebuild_pairs(self, state: State) -> None:
         """Rebuild the pair list and carry each surviving pair's warm start and tangential history over."""
-        self.pairs.build(state.x, self.model.bounding_radius, self.r_max)
+        m = self.model
+        self.pairs.build(state.x, m.bounding_radius, self.r_max, state.q, m.semi_axes)
         self.contacts.carry_over(self.pairs)
 
     def step(self, state: State) -> None:
         """Advance ``state`` by one time step ``dt`` (launches only; capturable)."""
         model, dt = self.model, self.dt
-        self.pairs.check_displacement(state.x)
+        self.pairs.check_displacement(state.x, state.q, model.bounding_radius)
         wp.capture_if(self.pairs.need_rebuild, on_true=lambda: self.rebuild_pairs(state))
         self._pair_contacts(state, dt)
         launch_wall_forces(self._wall_kernel, model, state, self.walls, self.law_pw, dt)
@@ -356,8 +387,7 @@ class Solver:
                 count = int(self.pairs.pair_count.numpy()[0])
                 cap = max(64, int(1.5 * count) + 16)
                 if cap < self.pairs.capacity:
-                    n = self.model.particle_count
-                    self.pairs = PairList(n, cap, self.skin, self.device)
+                    self.pairs = self._new_pairs(cap)
                     self.contacts = ContactData(cap, self.device, geometry=not self.fused)
                     self._graph = None
                     self.rebuild_pairs(state)

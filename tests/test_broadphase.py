@@ -520,3 +520,126 @@ def test_obb_overlap_conservative_for_superquadrics(device):
     assert hit.sum() > 0.2 * p  # many overlapping pairs are exercised
     assert not np.any(hit & ~got), f"overlapping superquadrics culled: {np.nonzero(hit & ~got)[0][:10]}"
     assert (~got).sum() > 0.1 * p  # and the test does cull
+
+
+# ---------------------------------------------------------------------------------------------- box filter
+
+
+def elongated_pack(rng: np.random.Generator, n: int) -> tuple[np.ndarray, ...]:
+    """Jittered lattice (spacing 1 m) of randomly oriented boxes with half extents 0.15..0.6 m (aspect up to
+    4), the bounding radius their circumradius |h| (a superquadric's bound lies below it). Float32."""
+    k = int(np.ceil(n ** (1.0 / 3.0)))
+    g = np.stack(np.meshgrid(*(np.arange(k),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)[:n]
+    x = (g + rng.uniform(-0.2, 0.2, g.shape))[rng.permutation(n)]
+    h = rng.uniform(0.15, 0.6, (n, 3))
+    q = random_quats(rng, n)
+    r = np.linalg.norm(h, axis=1)
+    return tuple(a.astype(np.float32) for a in (x, q, h, r))
+
+
+def box_pair_sets(x, q, h, r, skin: float) -> tuple[set, set]:
+    """float64 references of the box-filtered list on the float32 inputs: (pairs that must be listed: inside the
+    sphere cut-off band and overlapping under the exact SAT with half extents h + skin / 2; pairs that may be
+    listed: inside the band's outer edge and overlapping under the SAT inflated by 2 OBB_EPS, see
+    test_obb_overlap_matches_sat_and_sampling)."""
+    strict, loose = brute_force_pairs(x, r, skin)
+    x64, h64 = x.astype(np.float64), h.astype(np.float64) + 0.5 * skin
+    R = quat_to_matrix(q)
+
+    def sat(pairs, tol):
+        if not pairs:
+            return set()
+        p = np.array(sorted(pairs))
+        i, j = p[:, 0], p[:, 1]
+        ok = sat_reference(x64[i], R[i], h64[i], x64[j], R[j], h64[j], tol_factor=tol)
+        return set(map(tuple, p[ok].tolist()))
+
+    return sat(strict, 0.0), sat(loose, 2.0 * OBB_EPS)
+
+
+def test_box_filter_pairs_match_brute_force(device):
+    """Reference: the float64 sphere test (band as in the module docstring) and the float64 15-axis SAT of the
+    boxes inflated by skin / 2 (exact must be listed; listed must pass the SAT inflated by the device's
+    epsilon, as for obb_overlap). The list keeps the row-major order, and for these elongated boxes it is much
+    shorter than the sphere list (that is its purpose)."""
+    rng = np.random.default_rng(29)
+    x, q, h, r = elongated_pack(rng, 900)
+    skin = 0.1
+    must, may = box_pair_sets(x, q, h, r, skin)
+    pl = PairList(len(x), 4 * len(may) + 16, skin, device, box_filter=True)
+    pl.build(
+        wp.array(x, dtype=wp.vec3, device=device),
+        wp.array(r, dtype=wp.float32, device=device),
+        float(r.max()),
+        wp.array(q, dtype=wp.quat, device=device),
+        wp.array(h, dtype=wp.vec3, device=device),
+    )
+    pairs = pl.pairs_numpy()
+    assert_pairs_match(pairs, must, may)
+    assert_row_major(pairs, len(x))
+    np.testing.assert_array_equal(pl.q_ref.numpy(), q)
+    sphere_strict, _ = brute_force_pairs(x, r, skin)
+    assert len(must) > 300 and len(pairs) < 0.8 * len(sphere_strict), (len(pairs), len(sphere_strict))
+    with pytest.raises(ValueError, match="box_filter"):
+        pl.build(wp.array(x, dtype=wp.vec3, device=device), wp.array(r, dtype=wp.float32, device=device), 1.0)
+
+
+def test_box_filter_trigger_keeps_list_complete(device):
+    """Reference: the float64 SAT of the moved (uninflated) boxes. After random moves that rotate the elongated
+    boxes and translate them, the rebuild trigger must fire exactly when the bound max(|dx| + 2 r sin(theta/2))
+    exceeds skin / 2 (moves are drawn clear of the threshold by 1 %, far above float32 round-off), and while it
+    does not, every pair whose current boxes overlap must already be in the list built before the moves. A pure
+    rotation of one particle beyond the bound must fire (a displacement-only trigger would not)."""
+    rng = np.random.default_rng(31)
+    x, q, h, r = elongated_pack(rng, 600)
+    skin = 0.12
+    n = len(x)
+    xa = wp.array(x, dtype=wp.vec3, device=device)
+    ra = wp.array(r, dtype=wp.float32, device=device)
+    pl = PairList(n, 64 * n, skin, device, box_filter=True)
+    pl.build(
+        xa, ra, float(r.max()), wp.array(q, dtype=wp.quat, device=device), wp.array(h, dtype=wp.vec3, device=device)
+    )
+    listed = set(map(tuple, pl.pairs_numpy().tolist()))
+    R0 = quat_to_matrix(q)
+    fired = 0
+    for trial in range(6):
+        # per particle a budget b_i (fraction of skin / 2) split between rotation and translation
+        frac = 0.99 if trial % 2 == 0 else 1.01
+        budget = 0.5 * skin * frac * rng.uniform(0.5, 1.0, n)
+        budget[rng.integers(n)] = 0.5 * skin * frac  # the largest mover sits at the threshold +- 1 %
+        split = rng.uniform(0.0, 1.0, n)
+        theta = 2.0 * np.arcsin(np.minimum(1.0, split * budget / (2.0 * r)))
+        axis = rng.normal(size=(n, 3))
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        dq = np.column_stack([axis * np.sin(theta / 2)[:, None], np.cos(theta / 2)])
+        q1 = quat_mul(q.astype(np.float64), dq)
+        u = rng.normal(size=(n, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        x1 = x + u * ((1.0 - split) * budget)[:, None]
+        x1, q1 = x1.astype(np.float32), q1.astype(np.float32)
+        pl.check_displacement(
+            wp.array(x1, dtype=wp.vec3, device=device), wp.array(q1, dtype=wp.quat, device=device), ra
+        )
+        need = pl.needs_rebuild()
+        assert need == (frac > 1.0), (trial, need)
+        fired += need
+        if not need:
+            R1 = quat_to_matrix(q1)
+            ii, jj = np.triu_indices(n, 1)
+            close = np.linalg.norm(x1[ii] - x1[jj], axis=1) < r[ii] + r[jj]
+            ii, jj = ii[close], jj[close]
+            x64, h64 = x1.astype(np.float64), h.astype(np.float64)
+            hit = sat_reference(x64[ii], R1[ii], h64[ii], x64[jj], R1[jj], h64[jj])
+            touching = set(zip(ii[hit].tolist(), jj[hit].tolist(), strict=True))
+            assert touching <= listed, sorted(touching - listed)[:10]
+            assert len(touching) > 100
+    assert fired == 3
+    # one particle turned in place by more than the bound allows
+    k = int(np.argmax(r))
+    theta = 2.0 * np.arcsin(min(1.0, 1.05 * 0.5 * skin / (2.0 * r[k])))
+    q2 = q.copy()
+    q2[k] = quat_mul(q[k].astype(np.float64), np.array([0.0, 0.0, np.sin(theta / 2), np.cos(theta / 2)]))
+    pl.check_displacement(xa, wp.array(q2, dtype=wp.quat, device=device), ra)
+    assert pl.needs_rebuild()
+    assert np.allclose(R0, quat_to_matrix(pl.q_ref.numpy()), atol=1e-6)

@@ -115,3 +115,52 @@ def test_fused_contact_kernel_equals_two_kernel_path(device):
             assert np.array_equal(a, b), name
         elif name == "x":
             assert np.abs(a - b).max() < 1e-5
+
+
+def _elongated_bed(device: str, x=None, q=None, v=None, w=None):
+    s = Superquadric.from_aspect(3.0, 2.0, 0.01)
+    lo, hi = (0.0, 0.0, 0.0), (0.11, 0.11, 0.12)
+    if x is None:
+        x, q = lattice_pack(s, lo, hi, count=120, rng=4, orientation="random", spacing_factor=1.02, jitter=0.5)
+        v = np.tile([0.0, 0.0, -1.0], (len(x), 1))
+    mat = Material(density=2500.0, youngs_modulus=5.0e6, poisson_ratio=0.3, restitution=0.3, wall_restitution=0.3)
+    model = Model.from_shapes([s] * len(x), material=mat, device=device, walls=box_walls(lo, hi))
+    st = State(len(x), device)
+    st.set_from_numpy(x, q, v, w)
+    return model, st
+
+
+def test_box_pair_filter_same_contacts_as_sphere_filter(device):
+    """The box-filtered pair list drops only pairs whose inflated bounding boxes are apart, which cannot touch,
+    so from the same state a step gives the same forces as with the sphere filter. Reference: the sphere-filter
+    solver on a copy of a compacting bed of A = 3 ellipsoids (many sphere-only pairs). On the CPU equal bit for
+    bit (the box list is a subsequence of the sphere list in the same row-major order, and the dropped pairs add
+    nothing); on CUDA within float32 round-off of the atomic sums (1e-6 of the largest velocity). ``auto`` picks
+    the box filter for this shape and the sphere filter for spheres and B = 5 cubes."""
+    model, st = _elongated_bed(device)
+    Solver(model, 2.0e-5, check_interval=50, pair_filter="sphere").simulate(st, 3000)  # a compacted bed
+    arrs = [a.numpy() for a in (st.x, st.q, st.v, st.w)]
+    m1, s1 = _elongated_bed(device, *arrs)
+    m2, s2 = _elongated_bed(device, *arrs)
+    box = Solver(m1, 2.0e-5, check_interval=50)
+    sph = Solver(m2, 2.0e-5, check_interval=50, pair_filter="sphere")
+    assert box.pair_filter == "box"
+    box.simulate(s1, 1)
+    sph.simulate(s2, 1)
+    n_box = int(box.pairs.pair_count.numpy()[0])
+    n_sph = int(sph.pairs.pair_count.numpy()[0])
+    touching = int((sph.contacts.status.numpy()[:n_sph] == 1).sum())
+    assert touching > 30 and n_box < 0.8 * n_sph, (touching, n_box, n_sph)
+    assert int((box.contacts.status.numpy()[:n_box] == 1).sum()) == touching
+    for a, b in ((s1.v, s2.v), (s1.w, s2.w), (s1.x, s2.x)):
+        a, b = a.numpy(), b.numpy()
+        if device == "cpu":
+            assert np.array_equal(a, b)
+        else:
+            assert np.abs(a - b).max() <= 1e-6 * np.abs(b).max()
+    for A, B, want in ((1.0, 2.0, "sphere"), (1.0, 5.0, "sphere"), (3.0, 2.0, "box"), (1.0 / 3.0, 2.0, "sphere")):
+        s = Superquadric.from_aspect(A, B, 0.01)
+        m = Model.from_shapes([s], device=device)
+        assert Solver(m, 1.0e-5).pair_filter == want, (A, B)
+    with pytest.raises(ValueError, match="pair_filter"):
+        Solver(m, 1.0e-5, pair_filter="obb")

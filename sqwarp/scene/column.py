@@ -167,6 +167,7 @@ def build_system(
         deterministic=sol["deterministic"],
         capacity=capacity,
         precision=sol["narrowphase_precision"],
+        pair_filter=sol["pair_filter"],
     )
     return model, state, solver
 
