@@ -48,6 +48,7 @@ def build_case(
     fused: bool = True,
     deterministic: bool = False,
     pair_filter: str = "auto",
+    skin_factor: float = 0.2,
 ):
     """A model, state and solver for ``n`` particles on a lattice in a box (floor + 4 side walls)."""
     from sqwarp.model import Material, Model
@@ -88,6 +89,7 @@ def build_case(
         fused=fused,
         deterministic=deterministic,
         pair_filter=pair_filter,
+        skin=skin_factor * shape.bounding_radius,
     )
     return model, state, solver
 
@@ -104,6 +106,7 @@ def run_case(
     deterministic: bool = False,
     profile_steps: int = 0,
     pair_filter: str = "auto",
+    skin_factor: float = 0.2,
 ) -> dict:
     A, B = parse_shape(tag)
     dev = wp.get_device(device)
@@ -120,6 +123,7 @@ def run_case(
         fused=fused,
         deterministic=deterministic,
         pair_filter=pair_filter,
+        skin_factor=skin_factor,
     )
     t0 = time.perf_counter()
     solver.simulate(state, settle_steps)  # settling (includes compilation and the first graph capture)
@@ -177,6 +181,7 @@ def run_case(
         "contact_path": "fused" if fused else "two-kernel",
         "deterministic": deterministic,
         "pair_filter": solver.pair_filter,
+        "skin_factor": skin_factor,
         "pair_list_capacity_per_particle": solver.pairs.capacity / n,
         "profile": prof,
         "host": platform.node(),
@@ -263,6 +268,7 @@ def main() -> None:
     ap.add_argument("--deterministic", action="store_true", help="bitwise repeatable GPU mode (its cost)")
     ap.add_argument("--two-kernel", action="store_true", help="narrow phase and contact law as two kernels")
     ap.add_argument("--precision", choices=("float32", "float64"), default="float32", help="narrow-phase solve")
+    ap.add_argument("--skin-factor", type=float, default=0.2, help="pair-list skin / bounding radius")
     ap.add_argument("--pair-filter", choices=("auto", "sphere", "box"), default="auto", help="pair-list filter")
     ap.add_argument(
         "--profile", type=int, default=0, metavar="STEPS", help="also time each kernel over STEPS uncaptured steps"
@@ -302,6 +308,7 @@ def main() -> None:
                 args.deterministic,
                 args.profile,
                 args.pair_filter,
+                args.skin_factor,
             )
             if base is not None:
                 r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
@@ -309,6 +316,7 @@ def main() -> None:
             rows.append(r)
             suffix = ("_hostsnap" if args.snapshot == "host" else "") + ("_np64" if args.precision == "float64" else "")
             suffix += "" if args.pair_filter == "auto" else f"_{args.pair_filter}"
+            suffix += "" if args.skin_factor == 0.2 else f"_skin{args.skin_factor:g}"
             suffix += ("_twokernel" if args.two_kernel else "") + ("_deterministic" if args.deterministic else "")
             name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}{suffix}.json"
             with open(os.path.join(args.out, name), "w") as fh:

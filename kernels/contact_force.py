@@ -182,7 +182,7 @@ def pair_contact_force(
     """Contact law of one touching pair (i, j): normal ``n`` from i to j, overlap ``delta`` [m] > 0, contact point
     ``c`` [m] (world), curvature radii ``rr`` of i and j [m] (unclamped), tangential history ``xi_old`` [m] and
     its energy ``es_old`` [J]. Adds the forces and torques on both bodies and the dissipated energy (half to each)
-    with atomics. Returns (F_n [N], xi_new [m], es_new [J])."""
+    with atomics. Returns (F_n [N], xi_new [m], es_new [J], elastic energy [J]: Hertz 2/5 F_e delta plus es_new)."""
     ra = c - x[i]
     rb = c - x[j]
     vrel = (v[j] + wp.cross(w[j], rb)) - (v[i] + wp.cross(w[i], ra))
@@ -204,7 +204,7 @@ def pair_contact_force(
     half = wp.float64(0.5) * wp.float64(diss + dr)
     wp.atomic_add(dissipated, i, half)
     wp.atomic_add(dissipated, j, half)
-    return fn, xi, es
+    return fn, xi, es, el
 
 
 @wp.func
@@ -230,16 +230,18 @@ def slot_contact_law(
     torque: wp.array(dtype=wp.vec3),
     dissipated: wp.array(dtype=wp.float64),
     normal_force: wp.array(dtype=float),
+    elastic: wp.array(dtype=float),
 ):
     """The contact-law stage of pair-list slot ``p`` given its geometry (shared by the two-kernel path and the
     fused kernel): a touching pair (``status`` 1) gets :func:`pair_contact_force` and stores its new tangential
-    history and normal force; any other slot has its history and normal force cleared."""
+    history, normal force and elastic energy; any other slot has them cleared."""
     if status != STATUS_CONTACT:
         hist_xi[p] = wp.vec3(0.0)
         hist_es[p] = 0.0
         normal_force[p] = 0.0
+        elastic[p] = 0.0
         return
-    fn, xi, es = pair_contact_force(
+    fn, xi, es, el = pair_contact_force(
         pair_i[p],
         pair_j[p],
         n,
@@ -262,6 +264,7 @@ def slot_contact_law(
     hist_xi[p] = xi
     hist_es[p] = es
     normal_force[p] = fn
+    elastic[p] = el
 
 
 _PAIR_FORCE_KERNELS: dict = {}
@@ -297,6 +300,7 @@ def make_pair_forces_kernel(deterministic: bool = False):
         torque: wp.array(dtype=wp.vec3),
         dissipated: wp.array(dtype=wp.float64),
         normal_force: wp.array(dtype=float),
+        elastic: wp.array(dtype=float),
     ):
         p = wp.tid()
         if p >= wp.min(pair_count[0], pair_i.shape[0]):
@@ -324,6 +328,7 @@ def make_pair_forces_kernel(deterministic: bool = False):
             torque,
             dissipated,
             normal_force,
+            elastic,
         )
 
     _PAIR_FORCE_KERNELS[deterministic] = pair_forces
@@ -381,54 +386,6 @@ def launch_pair_forces(model, state, pairs, contacts, law: ContactLaw, dt: float
             contacts.hist_xi,
             contacts.hist_es,
         ],
-        outputs=[state.f, state.t, state.dissipated, contacts.normal_force],
-        device=model.device,
-    )
-
-
-@wp.kernel(enable_backward=False)
-def pair_elastic_energy(
-    pair_i: wp.array(dtype=wp.int32),
-    pair_j: wp.array(dtype=wp.int32),
-    pair_count: wp.array(dtype=wp.int32),
-    status: wp.array(dtype=wp.int32),
-    overlap: wp.array(dtype=float),
-    radii: wp.array(dtype=wp.vec2),
-    equivalent_radius: wp.array(dtype=float),
-    law: ContactLaw,
-    hist_es: wp.array(dtype=float),
-    # outputs
-    energy: wp.array(dtype=float),
-):
-    """Elastic energy stored in each slot's contact [J]: ``2/5 K delta^2.5`` (Hertz, with the R* the last force
-    evaluation used) plus the tangential spring energy; 0 for slots that do not touch."""
-    p = wp.tid()
-    if p >= wp.min(pair_count[0], pair_i.shape[0]) or status[p] != STATUS_CONTACT:
-        energy[p] = 0.0
-        return
-    rr = radii[p]
-    r_star = pair_radius(rr[0], equivalent_radius[pair_i[p]], rr[1], equivalent_radius[pair_j[p]], law)
-    d = overlap[p]
-    energy[p] = 0.4 * hertz_stiffness(r_star, law) * d * d * wp.sqrt(d) + hist_es[p]
-
-
-def launch_pair_elastic_energy(model, pairs, contacts, law: ContactLaw, energy: wp.array) -> None:
-    """Per-slot elastic energy of the current contacts into ``energy`` (float32, shape (capacity,)), evaluated on
-    demand (output samples) rather than stored every step."""
-    wp.launch(
-        pair_elastic_energy,
-        dim=pairs.capacity,
-        inputs=[
-            pairs.pair_i,
-            pairs.pair_j,
-            pairs.pair_count,
-            contacts.status,
-            contacts.overlap,
-            contacts.radii,
-            model.equivalent_radius,
-            law,
-            contacts.hist_es,
-        ],
-        outputs=[energy],
+        outputs=[state.f, state.t, state.dissipated, contacts.normal_force, contacts.elastic],
         device=model.device,
     )

@@ -4,18 +4,19 @@
 The two-kernel path (``narrowphase.py`` then ``contact_force.pair_forces``) stores every pair's normal, both
 contact points, curvature radii and iteration counts, and reads them back in the next launch. The step itself
 needs them only in registers, so the solver's default path runs this kernel instead: one launch per step less,
-about 40 bytes per pair-list slot less memory (normal, both points, packed flags), and less memory traffic.
+about 44 bytes per pair-list slot less memory (normal, both points, curvature radii, packed flags; the
+elastic energy is stored instead of the radii), and less memory traffic.
 Both paths call the same device functions (``make_pair_geometry`` and ``slot_contact_law``), so they give the
 same forces; the full geometry stays available on demand (``Solver.contact_geometry``) and for the tests.
 
-Per slot this kernel writes ``status``, ``overlap``, ``radii`` (for the elastic-energy ledger, evaluated on
-demand), ``normal_force`` and the persistent warm starts and tangential history.
+Per slot this kernel writes ``status``, ``overlap``, ``normal_force``, ``elastic`` (the contact's elastic energy,
+for the energy ledger) and the persistent warm starts and tangential history.
 """
 
 import warp as wp
 from sqwarp.kernels.contact_force import ContactLaw, slot_contact_law
 from sqwarp.kernels.integrate import deterministic_options
-from sqwarp.kernels.narrowphase import STATUS_CONTACT, NarrowphaseSettings, make_pair_geometry
+from sqwarp.kernels.narrowphase import NarrowphaseSettings, make_pair_geometry
 
 _KERNELS: dict = {}
 
@@ -58,8 +59,8 @@ def make_contact_kernel(
         # outputs
         status: wp.array(dtype=wp.int32),
         overlap: wp.array(dtype=float),
-        radii: wp.array(dtype=wp.vec2),
         normal_force: wp.array(dtype=float),
+        elastic: wp.array(dtype=float),
         f: wp.array(dtype=wp.vec3),
         torque: wp.array(dtype=wp.vec3),
         dissipated: wp.array(dtype=wp.float64),
@@ -85,8 +86,6 @@ def make_contact_kernel(
         )
         status[p] = st
         overlap[p] = ov
-        if st == STATUS_CONTACT:
-            radii[p] = rr  # for the elastic-energy ledger, evaluated on demand
         slot_contact_law(
             p,
             st,
@@ -109,6 +108,7 @@ def make_contact_kernel(
             torque,
             dissipated,
             normal_force,
+            elastic,
         )
 
     _KERNELS[key] = contact_step
@@ -145,8 +145,8 @@ def launch_contact_step(kernel, model, state, pairs, contacts, law: ContactLaw, 
         outputs=[
             contacts.status,
             contacts.overlap,
-            contacts.radii,
             contacts.normal_force,
+            contacts.elastic,
             state.f,
             state.t,
             state.dissipated,

@@ -13,15 +13,15 @@ PERSISTENT = ("warm_a", "warm_b", "warm_flag", "hist_xi", "hist_es")
 
 class ContactData:
     """Arrays of length ``capacity`` (one entry per pair-list slot) on one device. With ``geometry=False`` (the
-    solver's fused contact kernel) ``normal``, ``point_a``, ``point_b`` and ``info`` are empty.
+    solver's fused contact kernel) ``normal``, ``point_a``, ``point_b``, ``radii`` and ``info`` are empty.
 
     Geometry outputs of the narrow phase (valid where ``status == 1``): ``normal`` (vec3, from the pair's first
     particle i to j), ``overlap`` [m], ``point_a``/``point_b`` (the deepest points on i and j, world frame [m]),
     ``radii`` (vec2, curvature radii of i and j at their points [m], unclamped), ``info`` (int32: bits 0-1 the
     flags, bit 0 fallback used, bit 1 failed; bits 2 and up the Newton iterations of both solves; read them with
     :meth:`flags_numpy` and :meth:`iterations_numpy`).
-    Contact law output: ``normal_force`` [N] (the elastic energy is evaluated on demand,
-    ``Solver.pair_elastic_energy``).
+    Contact law output: ``normal_force`` [N] and ``elastic``, the contact's elastic energy [J] (Hertz 2/5 F_e delta
+    plus the tangential spring energy; 0 where not touching; ``Solver.pair_elastic_energy``).
     Persistent: ``warm_a``/``warm_b`` (last deepest points in each body's frame [m]), ``warm_flag`` (bit 0:
     warm_a is a converged solution, bit 1: warm_b is), ``hist_xi`` (tangential spring displacement, world frame
     [m]), ``hist_es`` (its energy [J]).
@@ -43,9 +43,10 @@ class ContactData:
         self.overlap = wp.zeros(cap, dtype=float, device=d)
         self.point_a = wp.zeros(g, dtype=wp.vec3, device=d)
         self.point_b = wp.zeros(g, dtype=wp.vec3, device=d)
-        self.radii = wp.zeros(cap, dtype=wp.vec2, device=d)
+        self.radii = wp.zeros(g, dtype=wp.vec2, device=d)
         self.info = wp.zeros(g, dtype=wp.int32, device=d)
         self.normal_force = wp.zeros(cap, dtype=float, device=d)
+        self.elastic = wp.zeros(cap, dtype=float, device=d)
         self.warm_a = wp.zeros(cap, dtype=wp.vec3, device=d)
         self.warm_b = wp.zeros(cap, dtype=wp.vec3, device=d)
         self.warm_flag = wp.zeros(cap, dtype=wp.int32, device=d)
@@ -91,7 +92,7 @@ class ContactData:
 
     def arrays(self) -> dict[str, wp.array]:
         """Every per-slot array by name."""
-        names = "status normal overlap point_a point_b radii info normal_force".split() + list(PERSISTENT)
+        names = "status normal overlap point_a point_b radii info normal_force elastic".split() + list(PERSISTENT)
         return {n: getattr(self, n) for n in names}
 
     def flags_numpy(self) -> np.ndarray:

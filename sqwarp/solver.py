@@ -30,7 +30,6 @@ from sqwarp.contact_data import ContactData
 from sqwarp.contacts import PairList
 from sqwarp.kernels.contact_force import (
     ContactLaw,
-    launch_pair_elastic_energy,
     launch_pair_forces,
     make_contact_law,
 )
@@ -280,11 +279,9 @@ class Solver:
 
     def pair_elastic_energy(self) -> wp.array:
         """Elastic energy [J] stored in each pair-list slot's contact at the last force evaluation (float32,
-        shape (capacity,), 0 where not touching). Computed on demand into a scratch buffer: valid until the next
+        shape (capacity,), 0 where not touching): the contact arrays' own ``elastic``, valid until the next
         step."""
-        out = self.contacts.scratch_float()
-        launch_pair_elastic_energy(self.model, self.pairs, self.contacts, self.law_pp, out)
-        return out
+        return self.contacts.elastic
 
     # ------------------------------------------------------------------------------------------------- run loop
     def _persistent_arrays(self, state: State) -> list[wp.array]:
