@@ -390,7 +390,7 @@ def gather_pair_data_kernel(
         dst[p] = dst.dtype(0)
 
 
-for _dtype in (wp.vec3, wp.float32, wp.int32):
+for _dtype in (wp.vec3, wp.vec2, wp.float32, wp.int32):
     wp.overload(gather_pair_data_kernel, {"src": wp.array(dtype=_dtype), "dst": wp.array(dtype=_dtype)})
 
 
@@ -701,7 +701,7 @@ def launch_gather_pair_data(remap: wp.array, valid_count: wp.array, src: wp.arra
     Args:
         remap: int32, shape (capacity,), from the last build.
         valid_count: int32, shape (1,), number of stored pairs ``min(pair_count, capacity)``.
-        src: Per-pair data indexed by the previous list (vec3, float32 or int32), any length.
+        src: Per-pair data indexed by the previous list (vec3, vec2, float32 or int32), any length.
         dst: Output, same dtype, shape (capacity,); must not alias ``src``.
     """
     wp.launch(

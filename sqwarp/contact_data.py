@@ -9,6 +9,11 @@ import warp as wp
 
 # Persistent arrays: carried from one pair-list build to the next through the remap (slot -> previous slot).
 PERSISTENT = ("warm_a", "warm_b", "warm_flag", "hist_xi", "hist_es")
+# Outputs of the last contact evaluation: a rebuild inside a step is followed by a new evaluation, but one made
+# by the host between steps (a pre-emptive grow) carries them over too, so that they still describe the
+# current contacts (output samples, the rest criterion) until the next step.
+OUTPUTS = ("status", "overlap", "normal_force", "elastic")
+GEOMETRY = ("normal", "point_a", "point_b", "radii", "info")
 
 
 class ContactData:
@@ -60,27 +65,34 @@ class ContactData:
             wp.vec3: self._scratch,
             wp.float32: wp.array(ptr=self._scratch.ptr, dtype=wp.float32, shape=(cap,), device=d),
             wp.int32: wp.array(ptr=self._scratch.ptr, dtype=wp.int32, shape=(cap,), device=d),
+            wp.vec2: wp.array(ptr=self._scratch.ptr, dtype=wp.vec2, shape=(cap,), device=d),
         }
 
+    def _slot_names(self, outputs: bool) -> tuple[str, ...]:
+        return PERSISTENT + ((OUTPUTS + (GEOMETRY if self.geometry else ())) if outputs else ())
+
     def grow(self, capacity: int) -> None:
-        """Reallocate to a larger capacity, keeping the persistent data of the existing slots."""
-        keep = {name: getattr(self, name) for name in PERSISTENT}
+        """Reallocate to a larger capacity, keeping the persistent data and the last outputs of the existing
+        slots."""
+        keep = {name: getattr(self, name) for name in self._slot_names(True)}
         n = self.capacity
         self.capacity = int(capacity)
         self._alloc(self.capacity)
         for name, a in keep.items():
             wp.copy(getattr(self, name), a, count=n)
 
-    def carry_over(self, pairs) -> None:
-        """Re-index every persistent array to the pair list just built (``pairs.remap``: new slot -> previous
-        slot; zero for new pairs), one array at a time through the scratch buffer. Launch-only (capturable).
+    def carry_over(self, pairs, outputs: bool = False) -> None:
+        """Re-index every persistent array (and with ``outputs`` the last evaluation's outputs) to the pair list
+        just built (``pairs.remap``: new slot -> previous slot; zero for new pairs, which were beyond the skin, so
+        not touching), one array at a time through the scratch buffer. Launch-only (capturable).
 
         Args:
             pairs: the :class:`sqwarp.contacts.PairList`, right after its ``build``.
+            outputs: also the outputs (for a rebuild between steps, which no evaluation follows).
         """
         from sqwarp.kernels.broadphase import gather_pair_data
 
-        for name in PERSISTENT:
+        for name in self._slot_names(outputs):
             a = getattr(self, name)
             tmp = self._views[a.dtype]
             wp.copy(tmp, a)

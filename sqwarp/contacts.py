@@ -233,8 +233,8 @@ class PairList:
         """Resets the sticky overflow word."""
         self.overflow.zero_()
 
-    def grow(self, min_capacity: int | None = None) -> None:
-        """Reallocates the pair arrays with capacity ``max(ceil(1.25 * n), min_capacity, capacity)``, ``n``
+    def grow(self, min_capacity: int | None = None, factor: float = 1.25) -> None:
+        """Reallocates the pair arrays with capacity ``max(ceil(factor * n), min_capacity, capacity)``, ``n``
         the largest pair count seen (overflow word or last count); never shrinks.
 
         Keeps the current and previous lists (so a following :meth:`build` remaps against the current list)
@@ -244,9 +244,10 @@ class PairList:
 
         Args:
             min_capacity: Lower bound of the new capacity.
+            factor: Headroom over the largest count seen.
         """
         seen = max(int(self.overflow.numpy()[0]), int(self.pair_count.numpy()[0]))
-        new_capacity = max(int(math.ceil(1.25 * seen)), int(min_capacity or 0), self.capacity)
+        new_capacity = max(int(math.ceil(factor * seen)), int(min_capacity or 0), self.capacity)
         if new_capacity != self.capacity:
             old = {
                 "pair_i": self.pair_i,

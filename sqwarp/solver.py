@@ -77,6 +77,13 @@ def _check_finite(
         bad[0] = 1
 
 
+# Pair-list headroom: between blocks the list grows to PAIR_HEADROOM x its pair count once that count passes
+# PAIR_GROW_AT of the capacity (at least by 10 %). Smaller values hold less memory (each slot carries about 90
+# bytes) but let a block overflow more often (rolled back and rerun); a settled or slowly flowing pack changes
+# its pair count by far less than 5 % per block. (1.25 and 0.9 before: 1.36 slots per pair in a settled bed.)
+PAIR_HEADROOM = 1.15
+PAIR_GROW_AT = 0.95
+
 BOX_FILTER_RATIO = 3.5
 """``pair_filter="auto"`` chooses the box filter when some particle's bounding radius cubed exceeds this times the
 product of its semi-axes, r^3 / (a b c): sphere 1, A = 1/2 2, B = 5 cube 2.7, A = 1/3 3, A = 2 4, A = 3 9."""
@@ -230,11 +237,12 @@ class Solver:
             self.model.particle_count, capacity, self.skin, self.device, box_filter=self.pair_filter == "box"
         )
 
-    def rebuild_pairs(self, state: State) -> None:
-        """Rebuild the pair list and carry each surviving pair's warm start and tangential history over."""
+    def rebuild_pairs(self, state: State, outputs: bool = False) -> None:
+        """Rebuild the pair list and carry each surviving pair's warm start and tangential history over (with
+        ``outputs``, also the last evaluation's status, overlap, forces: for a rebuild between steps)."""
         m = self.model
         self.pairs.build(state.x, m.bounding_radius, self.r_max, state.q, m.semi_axes)
-        self.contacts.carry_over(self.pairs)
+        self.contacts.carry_over(self.pairs, outputs)
 
     def step(self, state: State) -> None:
         """Advance ``state`` by one time step ``dt`` (launches only; capturable)."""
@@ -391,8 +399,8 @@ class Solver:
 
     def _grow(self) -> None:
         count = int(self.pairs.pair_count.numpy()[0])
-        new_cap = max(int(1.25 * count) + 16, int(1.25 * self.pairs.capacity))
-        self.pairs.grow(new_cap)
+        new_cap = max(int(PAIR_HEADROOM * count) + 16, int(1.1 * self.pairs.capacity))
+        self.pairs.grow(new_cap, factor=PAIR_HEADROOM)
         self.contacts.grow(self.pairs.capacity)
         self.diagnostics.pair_list_grows += 1
         self._graph = None
@@ -439,9 +447,10 @@ class Solver:
             self.diagnostics.narrow_failures += int(stats[0] - stats0[0])
             self.diagnostics.narrow_fallbacks += int(stats[1] - stats0[1])
             # pre-emptive growth keeps overflows (and their reruns) rare
-            if int(self.pairs.pair_count.numpy()[0]) > 0.9 * self.pairs.capacity:
+            if int(self.pairs.pair_count.numpy()[0]) > PAIR_GROW_AT * self.pairs.capacity:
                 self._grow()
-                self.rebuild_pairs(state)
+                # the block's last evaluation stays readable (output samples, rest criterion) for the new list
+                self.rebuild_pairs(state, outputs=True)
             done += k
             state.time += k * self.dt
             self.diagnostics.steps += k

@@ -164,3 +164,39 @@ def test_box_pair_filter_same_contacts_as_sphere_filter(device):
         assert Solver(m, 1.0e-5).pair_filter == want, (A, B)
     with pytest.raises(ValueError, match="pair_filter"):
         Solver(m, 1.0e-5, pair_filter="obb")
+
+
+def test_preemptive_grow_keeps_last_evaluation(device):
+    """A list that grows between blocks (pair count past 95 % of its capacity) is rebuilt by the host after the
+    block's last step; the outputs of that step's evaluation (status, normal force, elastic energy) must still
+    describe the same contacts afterwards, since output samples and the rest criterion read them. (Before this was
+    handled, a grow left them zero: no contact at all in that sample.) Reference: the same run with a capacity
+    that never grows, bit for bit on the CPU (same operations in the same order); on CUDA the touching-pair count
+    within 5 % (atomic order lets the two runs drift apart)."""
+    model, st = _pack(device, spacing=1.6)
+    model2, st2 = _pack(device, spacing=1.6)
+    small = Solver(model, 2.0e-5, capacity=64, check_interval=50)
+    big = Solver(model2, 2.0e-5, capacity=4000, check_interval=50)
+    compared = 0
+    for _ in range(60):
+        grows = small.diagnostics.pair_list_grows
+        rollbacks = small.diagnostics.rollbacks
+        small.simulate(st, 50)
+        big.simulate(st2, 50)
+        if small.diagnostics.pair_list_grows == grows or small.diagnostics.rollbacks != rollbacks:
+            continue
+        got, ref = {}, {}
+        for sol, out in ((small, got), (big, ref)):
+            cnt = min(int(sol.pairs.pair_count.numpy()[0]), sol.pairs.capacity)
+            on = sol.contacts.status.numpy()[:cnt] == 1
+            ij = zip(sol.pairs.pair_i.numpy()[:cnt][on].tolist(), sol.pairs.pair_j.numpy()[:cnt][on].tolist())
+            fn = sol.contacts.normal_force.numpy()[:cnt][on]
+            el = sol.pair_elastic_energy().numpy()[:cnt][on]
+            out.update({k: (a, b) for k, a, b in zip(ij, fn, el, strict=True)})
+        assert len(ref) > 0
+        if device == "cpu":
+            assert got == ref
+        else:
+            assert abs(len(got) - len(ref)) <= 0.05 * len(ref)
+        compared += 1
+    assert compared >= 1, compared
