@@ -434,7 +434,9 @@ def _support_points_kernel():
     return _SUPPORT_KERNEL["k"]
 
 
-def support_points(dirs: Any, abc: tuple[float, float, float], mn: tuple[float, float], device: str = "cpu") -> Any:
+def support_points(
+    dirs: Any, abc: tuple[float, float, float], mn: tuple[float, float], device: str | None = None
+) -> Any:
     """Support points of one superquadric for many body-frame directions, evaluated by the device ``support``
     function of the general exponent class (float32).
 
@@ -442,7 +444,8 @@ def support_points(dirs: Any, abc: tuple[float, float, float], mn: tuple[float, 
         dirs: Unit directions in the body frame, array-like of shape (K, 3) (normalised by the caller).
         abc: Semi-axes (a, b, c) [m].
         mn: Exponents (m, n).
-        device: Warp device to run on (``"cpu"`` by default: this is a host-side query).
+        device: Warp device to run on (default: ``sqwarp.geometry.host_query_device()``, the CPU where Warp can
+            compile for it: this is a host-side query).
 
     Returns:
         ``numpy.ndarray`` of shape (K, 3), float64 (values carry float32 precision): the surface points [m]
@@ -450,6 +453,10 @@ def support_points(dirs: Any, abc: tuple[float, float, float], mn: tuple[float, 
     """
     import numpy as np
 
+    if device is None:
+        from sqwarp.geometry import host_query_device
+
+        device = host_query_device()
     d = np.ascontiguousarray(np.asarray(dirs, dtype=np.float32).reshape(-1, 3))
     k = len(d)
     if k == 0:

@@ -1,5 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Host-side geometry queries that run the device narrow phase on the CPU (no second implementation)."""
+"""Host-side geometry queries that run the device code (no second implementation): on the CPU, or, where Warp
+has no CPU compiler (a GPU-only installation such as the staged one of ``../shared/gpu``), on the first CUDA
+device (:func:`host_query_device`)."""
 
 from __future__ import annotations
 
@@ -8,14 +10,31 @@ from types import SimpleNamespace
 import numpy as np
 
 
+def host_query_device() -> str:
+    """The Warp device for host-side geometry queries (support points, overlap checks of explicit particles):
+    ``"cpu"`` when Warp can compile CPU kernels, else ``"cuda:0"`` if present, else ``"cpu"`` (which then fails
+    with Warp's own error)."""
+    import warp as wp
+
+    if wp.is_cpu_available() or not wp.is_cuda_available():
+        return "cpu"
+    return "cuda:0"
+
+
 def pair_overlaps(
-    x: np.ndarray, q: np.ndarray, shapes: list, pair_i: np.ndarray, pair_j: np.ndarray, device: str = "cpu"
+    x: np.ndarray,
+    q: np.ndarray,
+    shapes: list,
+    pair_i: np.ndarray,
+    pair_j: np.ndarray,
+    device: str | None = None,
 ) -> np.ndarray:
     """Deepest-point overlap [m] of each listed pair (> 0: overlapping, <= 0: apart), float64 (K,).
 
     Args:
         x: Centres (N, 3) [m]. q: Quaternions (N, 4), (x, y, z, w). shapes: N Superquadric objects.
         pair_i, pair_j: Particle indices (K,) of the pairs to test.
+        device: Warp device (default :func:`host_query_device`).
     """
     import warp as wp
 
@@ -24,6 +43,7 @@ def pair_overlaps(
     from sqwarp.model import Model
     from sqwarp.state import State
 
+    device = device or host_query_device()
     K = len(pair_i)
     if K == 0:
         return np.zeros(0)

@@ -242,7 +242,7 @@ class Superquadric:
             raise ValueError("u must have nonzero rows (a direction)")
         from sqwarp.kernels.superquadric import support_points
 
-        pts = support_points(d / norm[:, None], (self.a, self.b, self.c), (self.m, self.n), device="cpu")
+        pts = support_points(d / norm[:, None], (self.a, self.b, self.c), (self.m, self.n))
         return pts[0] if single else pts
 
     def support_height(self, u: np.ndarray | list | tuple) -> np.ndarray | float:

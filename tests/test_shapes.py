@@ -441,3 +441,18 @@ def test_hashable_and_float_fields() -> None:
     assert all(type(v) is float for v in (s2.a, s2.b, s2.c, s2.m, s2.n))
     with pytest.raises(AttributeError):
         s1.a = 2.0  # type: ignore[misc]
+
+
+def test_host_query_device_without_cpu_compiler(monkeypatch):
+    """Host-side geometry queries (support points, the overlap check of explicit particles) run Warp kernels. A
+    GPU-only Warp (no CPU compiler, as staged on the GPU machines) must send them to the CUDA device instead of
+    failing: on such a build `sqwarp run` of an explicit-particle config stopped in config validation. Exact:
+    the choice is a rule, checked for every combination of the two backends."""
+    import warp as wp
+
+    from sqwarp.geometry import host_query_device
+
+    for cpu, cuda, want in ((True, True, "cpu"), (True, False, "cpu"), (False, True, "cuda:0"), (False, False, "cpu")):
+        monkeypatch.setattr(wp, "is_cpu_available", lambda c=cpu: c)
+        monkeypatch.setattr(wp, "is_cuda_available", lambda c=cuda: c)
+        assert host_query_device() == want, (cpu, cuda)
