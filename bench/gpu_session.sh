@@ -51,10 +51,14 @@ case "$1" in
         | tee -a "$L"
     }
     B --n 10000 --shapes A1-B2 --steps 500 --settle-steps 6000 --profile 200 --baseline .gpu/example_dem.py
-    B --n 1000000 --shapes A1-B2 A1-B5 A3-B2 --steps 200 --settle-steps 6000 --snapshot host
+    # 6,000 settling steps settle the A1-B2 lattice only; the blockier and elongated ones start taller (session 3:
+    # 2.0 and 0.2 contacts per particle after 6,000 steps, 3.5 and 2.8 when settled)
+    B --n 1000000 --shapes A1-B2 --steps 200 --settle-steps 6000 --snapshot host
+    B --n 1000000 --shapes A1-B5 A3-B2 --steps 200 --settle-steps 15000 --snapshot host
     B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 --profile 200
-    B --n 10000 --shapes A1-B5 A3-B2 --steps 500 --settle-steps 6000 --profile 200
-    B --n 100000 --shapes A1-B2 A1-B5 A3-B2 --steps 500 --settle-steps 6000 --profile 100
+    B --n 10000 --shapes A1-B5 A3-B2 --steps 500 --settle-steps 15000 --profile 200
+    B --n 100000 --shapes A1-B2 --steps 500 --settle-steps 6000 --profile 100
+    B --n 100000 --shapes A1-B5 A3-B2 --steps 500 --settle-steps 15000 --profile 100
     B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 --two-kernel
     ;;
   extra)

@@ -133,6 +133,7 @@ def run_case(
     wp.synchronize_device(device)
     st0 = solver.contacts.stats.numpy().copy()
     rb0 = int(solver.pairs.rebuild_count.numpy()[0])
+    grows0, rollbacks0 = solver.diagnostics.pair_list_grows, solver.diagnostics.rollbacks
     t0 = time.perf_counter()
     solver.simulate(state, steps)
     wp.synchronize_device(device)
@@ -174,6 +175,9 @@ def run_case(
         "fallback_rate": float(st1[1] - st0[1]) / solves,
         "failure_rate": float(st1[0] - st0[0]) / solves,
         "pair_list_rebuilds": int(solver.pairs.rebuild_count.numpy()[0]) - rb0,
+        # host-side list growths and block reruns in the timed steps (each re-captures the block's graph)
+        "pair_list_grows": solver.diagnostics.pair_list_grows - grows0,
+        "rollbacks": solver.diagnostics.rollbacks - rollbacks0,
         "device_memory_bytes_per_particle": (mem / n) if mem else None,
         "array_bytes_per_particle_by_part": {k: v / n for k, v in parts.items()} if parts else None,
         "graph_capture": bool(solver.use_graph),
