@@ -72,14 +72,15 @@ class ContactData:
         return PERSISTENT + ((OUTPUTS + (GEOMETRY if self.geometry else ())) if outputs else ())
 
     def grow(self, capacity: int) -> None:
-        """Reallocate to a larger capacity, keeping the persistent data and the last outputs of the existing
-        slots."""
+        """Reallocate to another capacity (larger, or smaller after :meth:`PairList.shrink`), keeping the persistent
+        data and the last outputs of the first ``min(old, new)`` slots."""
         keep = {name: getattr(self, name) for name in self._slot_names(True)}
-        n = self.capacity
+        n = min(self.capacity, int(capacity))
         self.capacity = int(capacity)
         self._alloc(self.capacity)
         for name, a in keep.items():
-            wp.copy(getattr(self, name), a, count=n)
+            if n:
+                wp.copy(getattr(self, name), a, count=n)
 
     def carry_over(self, pairs, outputs: bool = False) -> None:
         """Re-index every persistent array (and with ``outputs`` the last evaluation's outputs) to the pair list

@@ -249,23 +249,40 @@ class PairList:
         seen = max(int(self.overflow.numpy()[0]), int(self.pair_count.numpy()[0]))
         new_capacity = max(int(math.ceil(factor * seen)), int(min_capacity or 0), self.capacity)
         if new_capacity != self.capacity:
-            old = {
-                "pair_i": self.pair_i,
-                "pair_j": self.pair_j,
-                "remap": self.remap,
-                "_old_pair_j": self._old_pair_j,
-            }
-            # Row arrays and counts do not depend on the capacity; keep them as they are.
-            keep = {k: getattr(self, k) for k in ("_old_row_start", "_old_counts", "_old_valid_count")}
-            self._alloc_pairs(new_capacity)
-            for k, a in old.items():
-                wp.copy(getattr(self, k), a, count=a.shape[0])
-            for k, a in keep.items():
-                setattr(self, k, a)
-            # valid_count and _old_valid_count keep their values: they count what
-            # was stored under the old capacity, which is exactly what the copied arrays hold.
-            self.capacity = new_capacity
+            self._realloc(new_capacity)
         self.overflow.zero_()
+
+    def shrink(self, capacity: int) -> None:
+        """Reallocates the pair arrays with a smaller ``capacity``, which must hold the current list
+        (``pair_count``); slots ``[0, capacity)`` are kept, so the list, its order and a caller's per-pair data
+        (re-sized alike) stay valid without a rebuild. Host-side and allocating, like :meth:`grow`."""
+        count = int(self.pair_count.numpy()[0])
+        if capacity < count or capacity < 1:
+            raise ValueError(f"cannot shrink the pair list to {capacity} slots: it holds {count} pairs")
+        if capacity < self.capacity:
+            self._realloc(int(capacity))
+
+    def _realloc(self, new_capacity: int) -> None:
+        # per-slot arrays re-allocated, the first min(old, new) slots copied; the row arrays and counts do not
+        # depend on the capacity and are kept as they are (valid_count and _old_valid_count count what was stored,
+        # which the copied slots hold)
+        old = {
+            "pair_i": self.pair_i,
+            "pair_j": self.pair_j,
+            "remap": self.remap,
+            "_old_pair_j": self._old_pair_j,
+        }
+        keep = {k: getattr(self, k) for k in ("_old_row_start", "_old_counts", "_old_valid_count")}
+        self._alloc_pairs(new_capacity)
+        for k, a in old.items():
+            wp.copy(getattr(self, k), a, count=min(a.shape[0], new_capacity))
+        for k, a in keep.items():
+            setattr(self, k, a)
+        if new_capacity < self.capacity:
+            # the previous build's stored count must not exceed the arrays that now hold it
+            v = self._old_valid_count.numpy()
+            self._old_valid_count.assign(np.minimum(v, new_capacity).astype(np.int32))
+        self.capacity = new_capacity
 
     def resized(self, data: wp.array) -> wp.array:
         """Returns per-pair ``data`` re-allocated to the current capacity, the old slots copied (for the

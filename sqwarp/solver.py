@@ -55,6 +55,7 @@ class Diagnostics:
     rollbacks: int = 0
     """Blocks rerun after a pair-list overflow."""
     pair_list_grows: int = 0
+    pair_list_shrinks: int = 0
     narrow_failures: int = 0
     """Contacts whose narrow phase did not converge after the fallback (summed over steps)."""
     narrow_fallbacks: int = 0
@@ -81,8 +82,15 @@ def _check_finite(
 # PAIR_GROW_AT of the capacity (at least by 10 %). Smaller values hold less memory (each slot carries about 90
 # bytes) but let a block overflow more often (rolled back and rerun); a settled or slowly flowing pack changes
 # its pair count by far less than 5 % per block. (1.25 and 0.9 before: 1.36 slots per pair in a settled bed.)
+# Every growth re-captures the block's CUDA graph (tens of ms; on an H100 a compacting A3-B2 bed that grew every
+# few blocks ran host-bound at 800 us per step against 214 us of kernels), so a list that grows again within
+# PAIR_FAST_STEPS steps of its last growth grows to PAIR_HEADROOM_FAST x its count instead, and once it has not
+# grown for PAIR_FAST_STEPS steps a list above PAIR_SHRINK_AT x (PAIR_HEADROOM x count) shrinks back to that.
 PAIR_HEADROOM = 1.15
 PAIR_GROW_AT = 0.95
+PAIR_HEADROOM_FAST = 1.5
+PAIR_FAST_STEPS = 2000
+PAIR_SHRINK_AT = 1.05
 
 BOX_FILTER_RATIO = 3.5
 """``pair_filter="auto"`` chooses the box filter when some particle's bounding radius cubed exceeds this times the
@@ -186,6 +194,7 @@ class Solver:
         self._graph_state = None
         self.graph_error: str | None = None
         self._built = False
+        self._last_grow_step: int | None = None
         self.diagnostics = Diagnostics()
         self.update_material()
 
@@ -399,11 +408,28 @@ class Solver:
 
     def _grow(self) -> None:
         count = int(self.pairs.pair_count.numpy()[0])
-        new_cap = max(int(PAIR_HEADROOM * count) + 16, int(1.1 * self.pairs.capacity))
-        self.pairs.grow(new_cap, factor=PAIR_HEADROOM)
+        steps = self.diagnostics.steps
+        recent = self._last_grow_step is not None and steps - self._last_grow_step < PAIR_FAST_STEPS
+        factor = PAIR_HEADROOM_FAST if recent else PAIR_HEADROOM
+        new_cap = max(int(factor * count) + 16, int(1.1 * self.pairs.capacity))
+        self.pairs.grow(new_cap, factor=factor)
         self.contacts.grow(self.pairs.capacity)
         self.diagnostics.pair_list_grows += 1
+        self._last_grow_step = steps
         self._graph = None
+
+    def _maybe_shrink(self) -> None:
+        # a list grown fast (a compacting pack) returns to the normal headroom once its count is steady
+        if self._last_grow_step is None or self.diagnostics.steps - self._last_grow_step < PAIR_FAST_STEPS:
+            return
+        count = int(self.pairs.pair_count.numpy()[0])
+        target = int(PAIR_HEADROOM * count) + 16
+        if self.pairs.capacity > PAIR_SHRINK_AT * target:
+            self.pairs.shrink(target)
+            self.contacts.grow(self.pairs.capacity)
+            self.diagnostics.pair_list_shrinks += 1
+            self._last_grow_step = None
+            self._graph = None
 
     def simulate(self, state: State, steps: int) -> None:
         """Advance ``state`` by ``steps`` steps in blocks of ``check_interval``, checking between blocks.
@@ -451,6 +477,8 @@ class Solver:
                 self._grow()
                 # the block's last evaluation stays readable (output samples, rest criterion) for the new list
                 self.rebuild_pairs(state, outputs=True)
+            else:
+                self._maybe_shrink()  # keeps the slots (and their outputs) in place: no rebuild
             done += k
             state.time += k * self.dt
             self.diagnostics.steps += k

@@ -643,3 +643,26 @@ def test_box_filter_trigger_keeps_list_complete(device):
     pl.check_displacement(xa, wp.array(q2, dtype=wp.quat, device=device), ra)
     assert pl.needs_rebuild()
     assert np.allclose(R0, quat_to_matrix(pl.q_ref.numpy()), atol=1e-6)
+
+
+def test_shrink_keeps_list_and_remap(device):
+    """PairList.shrink to the pair count keeps the stored list exactly (slots [0, capacity) are copied, nothing is
+    rebuilt); a rebuild afterwards remaps against it like against the unshrunk list (reference: the (i, j) slot
+    map of the list before the rebuild, exact integers); shrinking below the pair count is refused."""
+    rng = np.random.default_rng(37)
+    x0, r = make_pack(rng, 500)
+    skin = 0.1
+    pl = build_list(x0, r, skin, device, capacity=20 * len(x0))
+    before = pl.pairs_numpy()
+    count = len(before)
+    with pytest.raises(ValueError, match="shrink"):
+        pl.shrink(count - 1)
+    pl.shrink(count + 3)
+    assert pl.capacity == count + 3 and pl.pair_i.shape[0] == count + 3
+    np.testing.assert_array_equal(pl.pairs_numpy(), before)
+    x1 = (x0 + rng.normal(0.0, 0.02, x0.shape)).astype(np.float32)
+    pl.build(wp.array(x1, dtype=wp.vec3, device=device), wp.array(r, dtype=wp.float32, device=device), float(r.max()))
+    after = pl.pairs_numpy()
+    assert not pl.overflowed() or int(pl.pair_count.numpy()[0]) > pl.capacity
+    k = int(pl.valid_count.numpy()[0])
+    np.testing.assert_array_equal(pl.remap.numpy()[:k], expected_remap(before, after))

@@ -200,3 +200,39 @@ def test_preemptive_grow_keeps_last_evaluation(device):
             assert abs(len(got) - len(ref)) <= 0.05 * len(ref)
         compared += 1
     assert compared >= 1, compared
+
+
+def test_fast_growth_then_shrink_reproduces_fixed_capacity_run(device, monkeypatch):
+    """Growths in quick succession use the fast headroom (1.5 x the count), and once the list has not grown for
+    the fast window it shrinks back to 1.15 x its count + 16; neither changes the dynamics. Here three growths
+    are forced between blocks (as a compacting pack would cause); the window (300 steps) and the shrink threshold
+    (1.0) are scaled down to this 80-particle pack (tuning, not physics). Reference: the same run with a fixed
+    large capacity (no growth, no shrink), bit for bit on the CPU (the touching pairs keep their row-major order
+    in any list), within float32 round-off growth elsewhere (as the overflow-rollback test)."""
+    import sqwarp.solver as S
+
+    monkeypatch.setattr(S, "PAIR_FAST_STEPS", 300)
+    monkeypatch.setattr(S, "PAIR_SHRINK_AT", 1.0)  # at ~60 pairs the + 16 slots would dominate the threshold
+    model, st = _pack(device, spacing=1.6)
+    model2, st2 = _pack(device, spacing=1.6)
+    small = Solver(model, 2.0e-5, capacity=64, check_interval=50)
+    big = Solver(model2, 2.0e-5, capacity=4000, check_interval=50)
+    small.simulate(st, 2000)
+    big.simulate(st2, 2000)
+    caps = [small.pairs.capacity]
+    for _ in range(3):
+        small._grow()
+        small.rebuild_pairs(st, outputs=True)
+        caps.append(small.pairs.capacity)
+    count = int(small.pairs.pair_count.numpy()[0])
+    assert caps[-1] >= int(S.PAIR_HEADROOM_FAST * count) + 16  # the later growths used the fast headroom
+    small.simulate(st, 1000)
+    big.simulate(st2, 1000)
+    assert small.diagnostics.pair_list_shrinks >= 1, small.diagnostics
+    count = int(small.pairs.pair_count.numpy()[0])
+    assert small.pairs.capacity <= int(S.PAIR_HEADROOM * count) + 16 + 0.1 * count, (small.pairs.capacity, count)
+    a, b = st.x.numpy(), st2.x.numpy()
+    if device == "cpu":
+        assert np.array_equal(a, b)
+    else:
+        assert np.abs(a - b).max() < 1e-5
