@@ -333,9 +333,6 @@ def make_pair_kernels(box: bool) -> tuple:
     return count_pairs, fill_pairs
 
 
-count_pairs_kernel, fill_pairs_kernel = make_pair_kernels(False)
-
-
 @wp.kernel
 def remap_pairs_kernel(
     pair_i: wp.array(dtype=wp.int32),
@@ -769,8 +766,6 @@ __all__ = [
     "add_tile_offsets_kernel",
     "check_displacement_kernel",
     "check_motion_kernel",
-    "count_pairs_kernel",
-    "fill_pairs_kernel",
     "finalize_count_kernel",
     "gather_pair_data",
     "gather_pair_data_kernel",

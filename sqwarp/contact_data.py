@@ -99,10 +99,6 @@ class ContactData:
             wp.copy(tmp, a)
             gather_pair_data(pairs, tmp, a)
 
-    def scratch_float(self) -> wp.array:
-        """The scratch buffer as float32 (shape (capacity,)); free between steps, overwritten by a rebuild."""
-        return self._views[wp.float32]
-
     def arrays(self) -> dict[str, wp.array]:
         """Every per-slot array by name."""
         names = "status normal overlap point_a point_b radii info normal_force elastic".split() + list(PERSISTENT)

@@ -418,11 +418,10 @@ class Solver:
         self._last_grow_step = steps
         self._graph = None
 
-    def _maybe_shrink(self) -> None:
+    def _maybe_shrink(self, count: int) -> None:
         # a list grown fast (a compacting pack) returns to the normal headroom once its count is steady
         if self._last_grow_step is None or self.diagnostics.steps - self._last_grow_step < PAIR_FAST_STEPS:
             return
-        count = int(self.pairs.pair_count.numpy()[0])
         target = int(PAIR_HEADROOM * count) + 16
         if self.pairs.capacity > PAIR_SHRINK_AT * target:
             self.pairs.shrink(target)
@@ -473,12 +472,13 @@ class Solver:
             self.diagnostics.narrow_failures += int(stats[0] - stats0[0])
             self.diagnostics.narrow_fallbacks += int(stats[1] - stats0[1])
             # pre-emptive growth keeps overflows (and their reruns) rare
-            if int(self.pairs.pair_count.numpy()[0]) > PAIR_GROW_AT * self.pairs.capacity:
+            count = int(self.pairs.pair_count.numpy()[0])
+            if count > PAIR_GROW_AT * self.pairs.capacity:
                 self._grow()
                 # the block's last evaluation stays readable (output samples, rest criterion) for the new list
                 self.rebuild_pairs(state, outputs=True)
             else:
-                self._maybe_shrink()  # keeps the slots (and their outputs) in place: no rebuild
+                self._maybe_shrink(count)  # keeps the slots (and their outputs) in place: no rebuild
             done += k
             state.time += k * self.dt
             self.diagnostics.steps += k
