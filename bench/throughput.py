@@ -49,8 +49,10 @@ def build_case(
     deterministic: bool = False,
     pair_filter: str = "auto",
     skin_factor: float = 0.2,
+    conservative: bool = False,
 ):
-    """A model, state and solver for ``n`` particles on a lattice in a box (floor + 4 side walls)."""
+    """A model, state and solver for ``n`` particles on a lattice in a box (floor + 4 side walls); with
+    ``conservative`` the common-normal contact geometry and the contact radius kept from each contact's onset."""
     from sqwarp.model import Material, Model
     from sqwarp.scene.packing import box_walls, lattice_pack
     from sqwarp.shapes import Superquadric
@@ -76,7 +78,14 @@ def build_case(
     rng = np.random.default_rng(seed)
     # jitter breaks the lattice symmetry (an unjittered stack of spheres settles into vertical chains)
     x, q = lattice_pack(shape, lo, hi, count=n, rng=rng, orientation="random", spacing_factor=sf, jitter=jit)
-    mat = Material(density=2500.0, youngs_modulus=1.0e6, poisson_ratio=0.2, restitution=0.5, friction=0.5)
+    mat = Material(
+        density=2500.0,
+        youngs_modulus=1.0e6,
+        poisson_ratio=0.2,
+        restitution=0.5,
+        friction=0.5,
+        curvature_radius_update="onset" if conservative else "step",
+    )
     model = Model.from_shapes([shape] * n, material=mat, device=device, walls=box_walls(lo, hi))
     state = State(n, device)
     state.set_from_numpy(x, q)
@@ -90,6 +99,7 @@ def build_case(
         deterministic=deterministic,
         pair_filter=pair_filter,
         skin=skin_factor * shape.bounding_radius,
+        contact_geometry="common_normal" if conservative else "deepest_point",
     )
     return model, state, solver
 
@@ -107,6 +117,7 @@ def run_case(
     profile_steps: int = 0,
     pair_filter: str = "auto",
     skin_factor: float = 0.2,
+    conservative: bool = False,
 ) -> dict:
     A, B = parse_shape(tag)
     dev = wp.get_device(device)
@@ -124,6 +135,7 @@ def run_case(
         deterministic=deterministic,
         pair_filter=pair_filter,
         skin_factor=skin_factor,
+        conservative=conservative,
     )
     t0 = time.perf_counter()
     solver.simulate(state, settle_steps)  # settling (includes compilation and the first graph capture)
@@ -185,6 +197,9 @@ def run_case(
         "contact_path": "fused" if fused else "two-kernel",
         "deterministic": deterministic,
         "pair_filter": solver.pair_filter,
+        "contact_geometry": solver.geometry_mode,
+        "curvature_radius_update": model.material.curvature_radius_update,
+        "common_normal_unconverged_rate": float(st1[2] - st0[2]) / solves,
         "skin_factor": skin_factor,
         "pair_list_capacity_per_particle": solver.pairs.capacity / n,
         "profile": prof,
@@ -275,6 +290,11 @@ def main() -> None:
     ap.add_argument("--skin-factor", type=float, default=0.2, help="pair-list skin / bounding radius")
     ap.add_argument("--pair-filter", choices=("auto", "sphere", "box"), default="auto", help="pair-list filter")
     ap.add_argument(
+        "--conservative",
+        action="store_true",
+        help="common-normal contact geometry with the contact radius kept from the onset (its cost)",
+    )
+    ap.add_argument(
         "--profile", type=int, default=0, metavar="STEPS", help="also time each kernel over STEPS uncaptured steps"
     )
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
@@ -313,6 +333,7 @@ def main() -> None:
                 args.profile,
                 args.pair_filter,
                 args.skin_factor,
+                args.conservative,
             )
             if base is not None:
                 r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
@@ -322,6 +343,7 @@ def main() -> None:
             suffix += "" if args.pair_filter == "auto" else f"_{args.pair_filter}"
             suffix += "" if args.skin_factor == 0.2 else f"_skin{args.skin_factor:g}"
             suffix += ("_twokernel" if args.two_kernel else "") + ("_deterministic" if args.deterministic else "")
+            suffix += "_conservative" if args.conservative else ""
             name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}{suffix}.json"
             with open(os.path.join(args.out, name), "w") as fh:
                 json.dump(r, fh, indent=2)

@@ -29,7 +29,9 @@ deposit only.
 
 Contact radius: each body's curvature radius ``1/|K_mean|`` at its own contact point is clamped to
 ``[r_min, r_max] x r_v`` (r_v its volume-equivalent radius; MFiX's [0.3, 10] by default), and
-``R* = R_A R_B / (R_A + R_B)``.
+``R* = R_A R_B / (R_A + R_B)``, every step (MFiX) or, with ``law.radius_at_onset``
+(``Material.curvature_radius_update = "onset"``), once at a contact's first touching step, kept in the slot's
+``hist_rs`` until the contact ends (a constant stiffness per contact: the Hertz force is then a potential force).
 """
 
 from __future__ import annotations
@@ -59,6 +61,8 @@ class ContactLaw:
     """1: the normal force is clamped at zero."""
     rolling: float
     """Rolling-resistance coefficient mu_r [-] (0: off)."""
+    radius_at_onset: int
+    """1: R* is evaluated at a contact's first touching step and kept (``hist_rs``) until it ends; 0: every step."""
 
 
 @wp.func
@@ -92,6 +96,16 @@ def pair_radius(r_a: float, r_eq_a: float, r_b: float, r_eq_b: float, law: Conta
     ra = clamp_radius(r_a, r_eq_a, law)
     rb = clamp_radius(r_b, r_eq_b, law)
     return ra * rb / (ra + rb)
+
+
+@wp.func
+def contact_radius(r_star: float, rs_old: float, law: ContactLaw) -> float:
+    """The R* [m] a touching contact uses this step: ``r_star`` (from the current curvature), or with
+    ``law.radius_at_onset`` the value stored at the contact's first touching step (``rs_old`` > 0; 0 for a new
+    contact)."""
+    if law.radius_at_onset != 0 and rs_old > 0.0:
+        return rs_old
+    return r_star
 
 
 @wp.func
@@ -175,20 +189,23 @@ def pair_contact_force(
     dt: float,
     xi_old: wp.vec3,
     es_old: float,
+    rs_old: float,
     f: wp.array(dtype=wp.vec3),
     torque: wp.array(dtype=wp.vec3),
     dissipated: wp.array(dtype=wp.float64),
 ):
     """Contact law of one touching pair (i, j): normal ``n`` from i to j, overlap ``delta`` [m] > 0, contact point
-    ``c`` [m] (world), curvature radii ``rr`` of i and j [m] (unclamped), tangential history ``xi_old`` [m] and
-    its energy ``es_old`` [J]. Adds the forces and torques on both bodies and the dissipated energy (half to each)
-    with atomics. Returns (F_n [N], xi_new [m], es_new [J], elastic energy [J]: Hertz 2/5 F_e delta plus es_new)."""
+    ``c`` [m] (world), curvature radii ``rr`` of i and j [m] (unclamped), tangential history ``xi_old`` [m], its
+    energy ``es_old`` [J] and the stored contact radius ``rs_old`` [m] (0 for a new contact; see
+    :func:`contact_radius`). Adds the forces and torques on both bodies and the dissipated energy (half to each)
+    with atomics. Returns (F_n [N], xi_new [m], es_new [J], elastic energy [J]: Hertz 2/5 F_e delta plus es_new,
+    R* used [m])."""
     ra = c - x[i]
     rb = c - x[j]
     vrel = (v[j] + wp.cross(w[j], rb)) - (v[i] + wp.cross(w[i], ra))
     vn = wp.dot(vrel, n)
     vt = vrel - n * vn
-    r_star = pair_radius(rr[0], equivalent_radius[i], rr[1], equivalent_radius[j], law)
+    r_star = contact_radius(pair_radius(rr[0], equivalent_radius[i], rr[1], equivalent_radius[j], law), rs_old, law)
     mi = mass[i]
     mj = mass[j]
     m_star = mi * mj / (mi + mj)
@@ -204,7 +221,7 @@ def pair_contact_force(
     half = wp.float64(0.5) * wp.float64(diss + dr)
     wp.atomic_add(dissipated, i, half)
     wp.atomic_add(dissipated, j, half)
-    return fn, xi, es, el
+    return fn, xi, es, el, r_star
 
 
 @wp.func
@@ -226,6 +243,7 @@ def slot_contact_law(
     dt: float,
     hist_xi: wp.array(dtype=wp.vec3),
     hist_es: wp.array(dtype=float),
+    hist_rs: wp.array(dtype=float),
     f: wp.array(dtype=wp.vec3),
     torque: wp.array(dtype=wp.vec3),
     dissipated: wp.array(dtype=wp.float64),
@@ -234,14 +252,21 @@ def slot_contact_law(
 ):
     """The contact-law stage of pair-list slot ``p`` given its geometry (shared by the two-kernel path and the
     fused kernel): a touching pair (``status`` 1) gets :func:`pair_contact_force` and stores its new tangential
-    history, normal force and elastic energy; any other slot has them cleared."""
+    history, contact radius, normal force and elastic energy; any other slot has them cleared."""
+    # hist_rs is read and written only where R* is kept from the onset (a uniform branch: the default rule
+    # costs no memory traffic for it)
     if status != STATUS_CONTACT:
         hist_xi[p] = wp.vec3(0.0)
         hist_es[p] = 0.0
+        if law.radius_at_onset != 0:
+            hist_rs[p] = 0.0
         normal_force[p] = 0.0
         elastic[p] = 0.0
         return
-    fn, xi, es, el = pair_contact_force(
+    rs_old = float(0.0)
+    if law.radius_at_onset != 0:
+        rs_old = hist_rs[p]
+    fn, xi, es, el, rs = pair_contact_force(
         pair_i[p],
         pair_j[p],
         n,
@@ -257,12 +282,15 @@ def slot_contact_law(
         dt,
         hist_xi[p],
         hist_es[p],
+        rs_old,
         f,
         torque,
         dissipated,
     )
     hist_xi[p] = xi
     hist_es[p] = es
+    if law.radius_at_onset != 0:
+        hist_rs[p] = rs
     normal_force[p] = fn
     elastic[p] = el
 
@@ -295,6 +323,7 @@ def make_pair_forces_kernel(deterministic: bool = False):
         dt: float,
         hist_xi: wp.array(dtype=wp.vec3),
         hist_es: wp.array(dtype=float),
+        hist_rs: wp.array(dtype=float),
         # outputs
         f: wp.array(dtype=wp.vec3),
         torque: wp.array(dtype=wp.vec3),
@@ -324,6 +353,7 @@ def make_pair_forces_kernel(deterministic: bool = False):
             dt,
             hist_xi,
             hist_es,
+            hist_rs,
             f,
             torque,
             dissipated,
@@ -347,6 +377,7 @@ def make_contact_law(
     r_max: float,
     clamp_tension: bool,
     rolling: float = 0.0,
+    radius_at_onset: bool = False,
 ) -> ContactLaw:
     """Fill a :class:`ContactLaw` struct (host)."""
     law = ContactLaw()
@@ -358,6 +389,7 @@ def make_contact_law(
     law.r_max = float(r_max)
     law.clamp_tension = 1 if clamp_tension else 0
     law.rolling = float(rolling)
+    law.radius_at_onset = 1 if radius_at_onset else 0
     return law
 
 
@@ -385,6 +417,7 @@ def launch_pair_forces(model, state, pairs, contacts, law: ContactLaw, dt: float
             float(dt),
             contacts.hist_xi,
             contacts.hist_es,
+            contacts.hist_rs,
         ],
         outputs=[state.f, state.t, state.dissipated, contacts.normal_force, contacts.elastic],
         device=model.device,

@@ -56,6 +56,7 @@ def make_contact_kernel(
         warm_flag: wp.array(dtype=wp.int32),
         hist_xi: wp.array(dtype=wp.vec3),
         hist_es: wp.array(dtype=float),
+        hist_rs: wp.array(dtype=float),
         # outputs
         status: wp.array(dtype=wp.int32),
         overlap: wp.array(dtype=float),
@@ -104,6 +105,7 @@ def make_contact_kernel(
             dt,
             hist_xi,
             hist_es,
+            hist_rs,
             f,
             torque,
             dissipated,
@@ -141,6 +143,7 @@ def launch_contact_step(kernel, model, state, pairs, contacts, law: ContactLaw, 
             contacts.warm_flag,
             contacts.hist_xi,
             contacts.hist_es,
+            contacts.hist_rs,
         ],
         outputs=[
             contacts.status,

@@ -16,6 +16,19 @@ For a pair (A, B):
 A solve that has not converged after the fallback is flagged and counted as a failure only if its result is a
 contact (its forces are applied); for a separated pair it is simply continued from its warm start next step.
 
+Common normal (``NarrowphaseSettings.common_normal``, ``Solver(contact_geometry="common_normal")``, off by
+default): the deepest-point overlap is not a potential of the force it drives (its gradient differs from the
+normal and from the lever arms by O(delta / size)), so a frictionless, undamped collision of blocky bodies does
+net work (``tests/test_blocky.py``). The option refines each touching pair to a stationary direction of the
+separation ``o(n) = h_A(n) + h_B(-n) - n . (x_B - x_A)`` (h: support functions), starting from A's support point
+in the deepest points' normal and going only downhill in o: the overlap is ``o(n)``, the points are the support
+points of A in ``n`` and of B in ``-n`` (their normals are exactly +-n), and where converged ``p_A - p_B = o n``.
+By the envelope theorem the gradients of o with respect to the relative position and rotations are then the
+normal and the lever arms to those points, so with a contact radius fixed per contact
+(``Material.curvature_radius_update = "onset"``) the Hertz force is a potential force. Refinements that stop
+short of their tolerance (common for blocky bodies with large face-to-face overlaps) keep their last iterate,
+are flagged (``FLAG_CN_UNCONVERGED``) and counted (``STAT_CN_UNCONVERGED``).
+
 Each constrained minimisation is solved by Newton's method on the surface of A itself: the surface is a level set
 of a degree-one homogeneous gauge, so ``y -> y / N_A(y)`` (A's body frame) is an exact retraction onto it. A step
 solves the 2x2 tangent-plane system of the Lagrangian Hessian ``P (Hess f + lambda H_A) P`` with
@@ -50,12 +63,15 @@ STATUS_NONE = 0
 STATUS_CONTACT = 1
 FLAG_FALLBACK = 1
 FLAG_FAILED = 2
-# ``info`` packs the flags (bits 0-1) and the Newton iterations of both solves (bits 2 and up) into one int32
-INFO_ITER_SHIFT = 2
+FLAG_CN_UNCONVERGED = 4
+# ``info`` packs the flags (bits 0-2) and the Newton iterations of both solves (bits 3 and up) into one int32
+INFO_ITER_SHIFT = 3
 
-# Counters in the ``stats`` array (int32): failures after fallback and fallbacks run.
+# Counters in the ``stats`` array (int32): failures after fallback, fallbacks run, and common-normal refinements
+# that did not converge (their pair keeps the deepest-point geometry).
 STAT_FAILURES = 0
 STAT_FALLBACKS = 1
+STAT_CN_UNCONVERGED = 2
 
 
 @dataclass(frozen=True)
@@ -73,11 +89,24 @@ class NarrowphaseSettings:
     """Homotopy stages of the fallback."""
     stage_iter: int = 12
     """Newton iterations per intermediate homotopy stage (the final stage gets ``max_iter``)."""
+    common_normal: bool = False
+    """Refine each touching pair's geometry from the deepest points to the common normal (see the module
+    docstring): an energy-conserving contact geometry, at the cost of a few more Newton iterations per contact."""
+    common_normal_iter: int = 8
+    """Newton iterations of the common-normal refinement."""
+    common_normal_tol: float = 1.0e-3
+    """Convergence of the refinement: tangential offset of the two witness points below this fraction of the
+    overlap (plus the precision's resolution of the contact points)."""
 
 
 # Round-off allowance of one evaluation of the objective f = N_B, relative to |f| (about 8 ulp): the Armijo test
 # accepts steps within it, and the stall tests treat decreases below it as no decrease.
 _RESOLUTION = {"float32": 1.0e-6, "float64": 2.0e-15}
+# Resolution of the witness points' offset relative to the pair's size: the floor of the common-normal
+# refinement's convergence test. In float32 the offset is noise at about 1e-5 (measured on blocky pairs): the
+# normal, the gradient direction at A's point, is resolved to ~1e-7 rad, and B's support point moves by that
+# times B's radius of curvature, up to ~100 sizes on the nearly flat faces of a blocky body.
+_POINT_RESOLUTION = {"float32": 1.0e-5, "float64": 1.0e-13}
 
 
 @dataclass(frozen=True)
@@ -313,6 +342,143 @@ def _make_deepest(spec, general, settings: NarrowphaseSettings):
     return deepest
 
 
+def _make_common_normal(spec, settings: NarrowphaseSettings):
+    """Newton refinement of a touching pair's contact geometry to the common normal (module docstring)."""
+    T = spec.types
+    scalar, vec3, vec2, mat33 = T.scalar, T.vec3, T.vec2, T.mat33
+    h = _helpers(T)
+    _tangent_basis, _finite3 = h.tangent_basis, h.finite3
+    MAX_IT = int(settings.common_normal_iter)
+    TOL = float(settings.common_normal_tol)
+    FLOOR = _POINT_RESOLUTION[T.name]
+    RES = _RESOLUTION[T.name]
+
+    @wp.func
+    def _witness(ya: vec3, abcA: vec3, mnA: vec2, abcB: vec3, mnB: vec2, RA: mat33, RB: mat33, D: vec3):
+        """For a point ``ya`` of A's surface (A's body frame): A's outward unit normal there (body ``nuA`` and
+        world ``n``), B's support point ``zb`` in direction ``-n`` (B's body frame) and ``r = p_A - p_B`` (world,
+        relative to A's centre: no large coordinates)."""
+        NA, gA = spec.gauge_grad(ya, abcA, mnA)
+        nuA = wp.normalize(gA)
+        n = RA * nuA
+        zb = spec.support(-(wp.transpose(RB) * n), abcB, mnB)
+        r = RA * ya - (D + RB * zb)
+        return nuA, n, zb, r
+
+    @wp.func
+    def common_normal(
+        ya0: vec3, abcA: vec3, mnA: vec2, abcB: vec3, mnB: vec2, rA: scalar, rB: scalar, RA: mat33, RB: mat33, D: vec3
+    ):
+        """Point ``ya`` of A's surface (A's body frame) whose outward normal ``n`` is anti-parallel to B's at B's
+        support point ``zb`` in direction ``-n`` and parallel to ``p_A - p_B``: a stationary direction of the
+        separation ``o(n) = h_A(n) + h_B(-n) - n . d`` (whose gradient on the sphere is the tangential offset
+        ``r_t`` of ``p_A - p_B``), from the deepest point ``ya0``. Newton on A's surface in A's tangent plane: a
+        step ``s`` moves ``p_A`` by ``s``, turns ``n`` by ``S_A s`` (A's shape operator) and so moves ``p_B`` by
+        ``-C_B^-1 S_A s`` (``C_B``: B's shape operator), so ``r_t`` changes by ``(I + C_B^-1 S_A - delta S_A) s``;
+        the step solves that system multiplied through by ``C_B`` (no inverse of a flat face's vanishing
+        curvature), within a trust radius, with backtracking on ``|r_t|``. Converged when ``|r_t|`` is below
+        ``tol delta`` plus the precision's floor, or when the overlap is: the first-order change of o that the
+        step predicts, ``r_t . S_A s``, is below ``1e-3 tol delta`` (contacts of two nearly flat faces, where the
+        witness points are ill-determined, the overlap and normal are not). Returns ``(ya, zb, n, r, converged)``."""
+        ya = ya0
+        nuA, n, zb, r = _witness(ya, abcA, mnA, abcB, mnB, RA, RB, D)
+        amin = wp.min(abcA[0], wp.min(abcA[1], abcA[2]))
+        trust = scalar(0.25) * amin
+        floor = wp.static(scalar(FLOOR)) * (rA + rB)
+        conv = int(0)
+        it = int(0)
+        done = int(0)
+        while done == 0:
+            t1, t2 = _tangent_basis(nuA)
+            u1 = RA * t1
+            u2 = RA * t2
+            r1 = wp.dot(r, u1)
+            r2 = wp.dot(r, u2)
+            rt = wp.sqrt(r1 * r1 + r2 * r2)
+            delta = wp.dot(r, n)
+            if rt <= wp.static(scalar(TOL)) * wp.abs(delta) + floor:
+                conv = 1
+                done = 1
+            elif it >= MAX_IT:
+                done = 1
+            else:
+                NA, gA, HA = spec.gauge_hess(ya, abcA, mnA)
+                NB, gB, HB = spec.gauge_hess(zb, abcB, mnB)
+                iA = scalar(1.0) / wp.length(gA)
+                iB = scalar(1.0) / wp.length(gB)
+                v1 = wp.transpose(RB) * u1
+                v2 = wp.transpose(RB) * u2
+                # shape operators in the tangent basis (u1, u2) of the common tangent plane [1/m]
+                a11 = wp.dot(t1, HA * t1) * iA
+                a12 = wp.dot(t1, HA * t2) * iA
+                a22 = wp.dot(t2, HA * t2) * iA
+                b11 = wp.dot(v1, HB * v1) * iB
+                b12 = wp.dot(v1, HB * v2) * iB
+                b22 = wp.dot(v2, HB * v2) * iB
+                # J = C_B + S_A - delta C_B S_A, rhs = -C_B r_t
+                j11 = b11 + a11 - delta * (b11 * a11 + b12 * a12)
+                j12 = b12 + a12 - delta * (b11 * a12 + b12 * a22)
+                j21 = b12 + a12 - delta * (b12 * a11 + b22 * a12)
+                j22 = b22 + a22 - delta * (b12 * a12 + b22 * a22)
+                c1 = -(b11 * r1 + b12 * r2)
+                c2 = -(b12 * r1 + b22 * r2)
+                det = j11 * j22 - j12 * j21
+                scale = wp.abs(j11) + wp.abs(j12) + wp.abs(j21) + wp.abs(j22)
+                if wp.abs(det) <= scalar(1.0e-12) * scale * scale or not wp.isfinite(det):
+                    done = 1  # both surfaces flat here: the witness points are indeterminate
+                else:
+                    s1 = (j22 * c1 - j12 * c2) / det
+                    s2 = (j11 * c2 - j21 * c1) / det
+                    # first-order change of o along the step (its gradient r_t times the normal's turn S_A s)
+                    do = r1 * (a11 * s1 + a12 * s2) + r2 * (a12 * s1 + a22 * s2)
+                    if wp.abs(do) <= wp.static(scalar(1.0e-3 * TOL)) * wp.abs(delta):
+                        conv = 1
+                        done = 1
+                    if do > scalar(0.0):
+                        # towards a saddle of o (deep overlaps of blocky bodies): go the other way, downhill
+                        s1 = -s1
+                        s2 = -s2
+                        do = -do
+                    sn = wp.sqrt(s1 * s1 + s2 * s2)
+                    if sn > trust:
+                        s1 = s1 * trust / sn
+                        s2 = s2 * trust / sn
+                        do = do * trust / sn
+                    # round-off of o, a small difference of terms of the bodies' size
+                    ores = wp.static(scalar(8.0 * RES)) * (wp.length(RA * ya) + wp.length(D) + wp.length(zb))
+                    alpha = scalar(1.0)
+                    k = int(0)
+                    accepted = int(0)
+                    while k < 8 and accepted == 0 and done == 0:
+                        yt = ya + (t1 * s1 + t2 * s2) * alpha
+                        yt = yt / spec.gauge(yt, abcA, mnA)
+                        nut, nt, zbt, rtv = _witness(yt, abcA, mnA, abcB, mnB, RA, RB, D)
+                        tr_ = rtv - nt * wp.dot(rtv, nt)
+                        # Armijo on o itself (the search never raises the overlap above its start), and the offset
+                        # must shrink: a stationary point is sought, not the minimum along a flat face
+                        ot = wp.dot(rtv, nt)
+                        if (
+                            _finite3(rtv) == 1
+                            and ot <= delta + scalar(1.0e-4) * alpha * do + ores
+                            and wp.length(tr_) < rt
+                        ):
+                            accepted = 1
+                            ya = yt
+                            nuA = nut
+                            n = nt
+                            zb = zbt
+                            r = rtv
+                        else:
+                            alpha = alpha * scalar(0.5)
+                        k = k + 1
+                    if accepted == 0:
+                        done = 1
+                    it = it + 1
+        return ya, zb, n, r, conv
+
+    return common_normal
+
+
 _GEOMETRY: dict = {}
 _KERNELS: dict = {}
 
@@ -337,6 +503,9 @@ def make_pair_geometry(
     spec = shape_funcs(exponents, precision)
     general = shape_funcs(None, precision)
     deepest = _make_deepest(spec, general, settings)
+    COMMON = bool(settings.common_normal)
+    common_normal = _make_common_normal(spec, settings) if COMMON else None
+    _finite3 = _helpers(T).finite3
     scalar, vec2, vec3, quat = T.scalar, T.vec2, T.vec3, T.quat
     WIDE = precision != "float32"
 
@@ -411,10 +580,10 @@ def make_pair_geometry(
         warm_b[p] = wp.vec3(yb)
         conv = ca * cb
         warm_flag[p] = ca | (cb << 1)
-        NA, gA, HA = spec.gauge_hess(ya, sA, eA)
-        NB, gB, HB = spec.gauge_hess(yb, sB, eB)
-        na = RA * wp.normalize(gA)
-        nb = RB * wp.normalize(gB)
+        NA0, gA0 = spec.gauge_grad(ya, sA, eA)
+        NB0, gB0 = spec.gauge_grad(yb, sB, eB)
+        na = RA * wp.normalize(gA0)
+        nb = RB * wp.normalize(gB0)
         n = wp.normalize(na - nb)
         pa = XA + RA * ya
         pb = XB + RB * yb
@@ -424,6 +593,29 @@ def make_pair_geometry(
             fl = FLAG_FALLBACK
             wp.atomic_add(stats, STAT_FALLBACKS, 1)
         touching = fa_ < scalar(1.0) and delta > scalar(0.0)
+        if wp.static(COMMON):
+            if touching:
+                # start at A's support point in the deepest points' normal: the search then starts at the
+                # separation o(n) along that normal and only goes downhill from it
+                ys = spec.support(wp.transpose(RA) * n, sA, eA)
+                yc, zc, nc, rc, cc = common_normal(ys, sA, eA, sB, eB, rA, rB, RA, RB, D)
+                dc = wp.dot(rc, nc)
+                if dc > scalar(0.0) and _finite3(rc) == 1:
+                    # the common-normal geometry: p_A - p_B = delta n (to the tolerance), so the midpoint
+                    # force's line of action passes through both witness points. An unconverged refinement's
+                    # last iterate is still nearer to it than the deepest points (the line search only accepts
+                    # decreases of the offset), and switching geometries between steps would make delta jump.
+                    ya = yc
+                    yb = zc
+                    n = nc
+                    pa = XA + RA * yc
+                    pb = pa - rc
+                    delta = dc
+                if cc == 0:
+                    fl = fl | FLAG_CN_UNCONVERGED
+                    wp.atomic_add(stats, STAT_CN_UNCONVERGED, 1)
+        NA, gA, HA = spec.gauge_hess(ya, sA, eA)
+        NB, gB, HB = spec.gauge_hess(yb, sB, eB)
         if conv == 0 and touching:
             # a failure matters only where the result is used as a contact; an unconverged solve of a separated
             # pair is continued from its warm start next step

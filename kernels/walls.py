@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
-from sqwarp.kernels.contact_force import ContactLaw, clamp_radius, hertz_mindlin, rolling_torque
+from sqwarp.kernels.contact_force import ContactLaw, clamp_radius, contact_radius, hertz_mindlin, rolling_torque
 from sqwarp.kernels.superquadric import mean_curvature, shape_funcs
 
 _KERNELS: dict = {}
@@ -57,6 +57,7 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
         dt: float,
         hist_xi: wp.array(dtype=wp.vec3),
         hist_es: wp.array(dtype=float),
+        hist_rs: wp.array(dtype=float),
         # outputs
         f: wp.array(dtype=wp.vec3),
         torque: wp.array(dtype=wp.vec3),
@@ -121,6 +122,8 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
                         # concave wall: 1/R* = 1/R_particle - 1/R_cylinder
                         kc = wp.max(kc - 1.0 / Rc, 0.0)
                     r_star = clamp_radius(1.0 / wp.max(kc, 1.0e-30), equivalent_radius[i], law)
+                    if law.radius_at_onset != 0:
+                        r_star = contact_radius(r_star, hist_rs[h], law)
                     r = c - xi_
                     vc = v[i] + wp.cross(w[i], r) - wall_velocity[k]
                     vn = wp.dot(vc, n_in)
@@ -130,6 +133,8 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
                     )
                     hist_xi[h] = hx
                     hist_es[h] = es
+                    if law.radius_at_onset != 0:
+                        hist_rs[h] = r_star
                     fc = n_in * fn + ft
                     req = equivalent_radius[i]
                     mr, dr = rolling_torque(w[i], fn, r_star, 0.4 * mass[i] * req * req, dt, law)
@@ -144,6 +149,8 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
             if touching == 0:
                 hist_xi[h] = wp.vec3(0.0)
                 hist_es[h] = 0.0
+                if law.radius_at_onset != 0:
+                    hist_rs[h] = 0.0
                 wall_normal_force[h] = 0.0
                 wall_elastic[h] = 0.0
             wall_contact[h] = touching
@@ -202,6 +209,8 @@ class WallArrays:
         n = particle_count * W
         self.hist_xi = wp.zeros(n, dtype=wp.vec3, device=device)
         self.hist_es = wp.zeros(n, dtype=float, device=device)
+        self.hist_rs = wp.zeros(n, dtype=float, device=device)
+        """Contact radius R* kept from each contact's onset (``Material.curvature_radius_update = "onset"``) [m]."""
         self.contact = wp.zeros(n, dtype=wp.int32, device=device)
         self.normal_force = wp.zeros(n, dtype=float, device=device)
         self.elastic = wp.zeros(n, dtype=float, device=device)
@@ -241,6 +250,7 @@ def launch_wall_forces(kernel, model, state, walls: WallArrays, law: ContactLaw,
             float(dt),
             walls.hist_xi,
             walls.hist_es,
+            walls.hist_rs,
         ],
         outputs=[state.f, state.t, state.dissipated, walls.contact, walls.normal_force, walls.elastic, walls.work],
         device=model.device,

@@ -152,6 +152,11 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
         "clamp_tension": (_bool, True, "clamp the normal force at zero (no attraction)"),
         "curvature_radius_min": (POS, 0.3, "lower clamp of a contact curvature radius / r_v"),
         "curvature_radius_max": (POS, 10.0, "upper clamp of a contact curvature radius / r_v"),
+        "curvature_radius_update": (
+            _str("step", "onset"),
+            "step",
+            "contact radius R* from the current curvature every step (MFiX), or kept from each contact's onset",
+        ),
         "rolling_friction": (NONNEG, 0.0, "rolling-resistance coefficient (0 = off)"),
     },
     "domain": {
@@ -225,6 +230,12 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
             "auto",
             "pair-list filter: bounding spheres, or also inflated bounding boxes (rotation-aware rebuild); "
             "auto = box for elongated bodies (r^3 / abc > 3.5)",
+        ),
+        "contact_geometry": (
+            _str("deepest_point", "common_normal"),
+            "deepest_point",
+            "particle-particle contact geometry: MFiX's deepest points, or refined to the common normal "
+            "(energy-conserving with curvature_radius_update = onset)",
         ),
     },
 }

@@ -8,7 +8,7 @@ import numpy as np
 import warp as wp
 
 # Persistent arrays: carried from one pair-list build to the next through the remap (slot -> previous slot).
-PERSISTENT = ("warm_a", "warm_b", "warm_flag", "hist_xi", "hist_es")
+PERSISTENT = ("warm_a", "warm_b", "warm_flag", "hist_xi", "hist_es", "hist_rs")
 # Outputs of the last contact evaluation: a rebuild inside a step is followed by a new evaluation, but one made
 # by the host between steps (a pre-emptive grow) carries them over too, so that they still describe the
 # current contacts (output samples, the rest criterion) until the next step.
@@ -22,15 +22,18 @@ class ContactData:
 
     Geometry outputs of the narrow phase (valid where ``status == 1``): ``normal`` (vec3, from the pair's first
     particle i to j), ``overlap`` [m], ``point_a``/``point_b`` (the deepest points on i and j, world frame [m]),
-    ``radii`` (vec2, curvature radii of i and j at their points [m], unclamped), ``info`` (int32: bits 0-1 the
-    flags, bit 0 fallback used, bit 1 failed; bits 2 and up the Newton iterations of both solves; read them with
+    ``radii`` (vec2, curvature radii of i and j at their points [m], unclamped), ``info`` (int32: bits 0-2 the
+    flags, bit 0 fallback used, bit 1 failed, bit 2 common-normal refinement short of its tolerance; bits 3 and up
+    the Newton iterations of both solves; read them with
     :meth:`flags_numpy` and :meth:`iterations_numpy`).
     Contact law output: ``normal_force`` [N] and ``elastic``, the contact's elastic energy [J] (Hertz 2/5 F_e delta
     plus the tangential spring energy; 0 where not touching; ``Solver.pair_elastic_energy``).
     Persistent: ``warm_a``/``warm_b`` (last deepest points in each body's frame [m]), ``warm_flag`` (bit 0:
     warm_a is a converged solution, bit 1: warm_b is), ``hist_xi`` (tangential spring displacement, world frame
-    [m]), ``hist_es`` (its energy [J]).
-    ``stats`` (int32, 4): failures after fallback, fallbacks run, (reserved), (reserved), cumulative until reset.
+    [m]), ``hist_es`` (its energy [J]), ``hist_rs`` (the contact radius R* of a contact that keeps its onset value,
+    ``Material.curvature_radius_update = "onset"``, 0 for none [m]).
+    ``stats`` (int32, 4): failures after fallback, fallbacks run, unconverged common-normal refinements, (reserved),
+    cumulative until reset.
     """
 
     def __init__(self, capacity: int, device: str, *, geometry: bool = True) -> None:
@@ -57,6 +60,7 @@ class ContactData:
         self.warm_flag = wp.zeros(cap, dtype=wp.int32, device=d)
         self.hist_xi = wp.zeros(cap, dtype=wp.vec3, device=d)
         self.hist_es = wp.zeros(cap, dtype=float, device=d)
+        self.hist_rs = wp.zeros(cap, dtype=float, device=d)
         # one scratch buffer (12 bytes per slot, the largest persistent element) for the remap gather, reused
         # for each persistent array in turn through typed views of the same memory: 12 instead of 44 bytes per
         # slot for the previous build's copies
@@ -105,7 +109,8 @@ class ContactData:
         return {n: getattr(self, n) for n in names}
 
     def flags_numpy(self) -> np.ndarray:
-        """Per-slot flags (int32, shape (capacity,)): bit 0 fallback used, bit 1 failed. Synchronises."""
+        """Per-slot flags (int32, shape (capacity,)): bit 0 fallback used, bit 1 failed, bit 2 common-normal
+        refinement short of its tolerance. Synchronises."""
         from sqwarp.kernels.narrowphase import INFO_ITER_SHIFT
 
         return self.info.numpy() & ((1 << INFO_ITER_SHIFT) - 1)

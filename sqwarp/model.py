@@ -13,6 +13,9 @@ import warp as wp
 
 from sqwarp.shapes import Superquadric
 
+CURVATURE_RADIUS_UPDATES = ("step", "onset")
+"""Values of :attr:`Material.curvature_radius_update`."""
+
 
 @dataclass(frozen=True)
 class Material:
@@ -49,8 +52,22 @@ class Material:
     """Lower clamp of each particle's contact curvature radius, in units of its volume-equivalent radius."""
     curvature_radius_max: float = 10.0
     """Upper clamp of each particle's contact curvature radius, in units of its volume-equivalent radius."""
+    curvature_radius_update: str = "step"
+    """When the contact radius R* is evaluated: ``"step"`` (MFiX's rule, the default) from the curvature at the
+    current contact points every step; ``"onset"`` once, at a contact's first touching step, and kept until it
+    ends (particle-particle and wall contacts). ``"step"`` lets the Hertz stiffness change within a contact, so the
+    elastic force does net work when the contact points move over regions of different curvature (blocky bodies:
+    faces against edges); ``"onset"`` makes the normal force a potential force (with the common-normal geometry,
+    ``Solver(contact_geometry="common_normal")``, frictionless undamped collisions conserve energy)."""
     rolling_friction: float = 0.0
     """Rolling-resistance coefficient (constant directional torque model, off by default) [-]."""
+
+    def __post_init__(self) -> None:
+        if self.curvature_radius_update not in CURVATURE_RADIUS_UPDATES:
+            raise ValueError(
+                f"curvature_radius_update must be one of {', '.join(map(repr, CURVATURE_RADIUS_UPDATES))}, "
+                f"got {self.curvature_radius_update!r}"
+            )
 
     def effective(self) -> dict[str, float]:
         """Pair constants of the Hertz-Mindlin law: E* and G* for particle-particle and particle-wall pairs [Pa],

@@ -21,12 +21,12 @@ failures are counted (``diagnostics``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import warp as wp
 
-from sqwarp.contact_data import ContactData
+from sqwarp.contact_data import PERSISTENT, ContactData
 from sqwarp.contacts import PairList
 from sqwarp.kernels.contact_force import (
     ContactLaw,
@@ -60,6 +60,9 @@ class Diagnostics:
     """Contacts whose narrow phase did not converge after the fallback (summed over steps)."""
     narrow_fallbacks: int = 0
     """Pair solves that needed the homotopy fallback (summed over steps)."""
+    common_normal_unconverged: int = 0
+    """Contacts whose common-normal refinement (``NarrowphaseSettings.common_normal``) did not converge and which
+    kept their deepest-point geometry (summed over steps)."""
 
 
 @wp.kernel(enable_backward=False)
@@ -135,6 +138,12 @@ class Solver:
             overlap), ``"box"`` (and the bounding boxes inflated by half the skin overlap; the rebuild trigger then
             counts rotation too) or ``"auto"`` (default): ``"box"`` where the bounding spheres are loose
             (:func:`auto_pair_filter`: elongated bodies), else ``"sphere"``.
+        contact_geometry: ``"deepest_point"`` (MFiX's: the two deepest points, normal from their surface normals,
+            overlap their distance along it) or ``"common_normal"`` (refined from the deepest points to the common
+            normal: witness points whose normals are anti-parallel and joined along them, so the overlap is the
+            separation ``h_A(n) + h_B(-n) - n . (x_B - x_A)`` at its stationary point and its gradient is the applied
+            force's: with ``Material.curvature_radius_update = "onset"`` the contact force is conservative;
+            a few more Newton iterations per contact). ``None`` (default): as ``settings.common_normal`` says.
     """
 
     def __init__(
@@ -152,6 +161,7 @@ class Solver:
         precision: str = "float32",
         fused: bool = True,
         pair_filter: str = "auto",
+        contact_geometry: str | None = None,
     ) -> None:
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive finite time step [s], got {dt}")
@@ -161,6 +171,11 @@ class Solver:
             raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, got {precision!r}")
         if pair_filter not in ("auto", "sphere", "box"):
             raise ValueError(f"pair_filter must be 'auto', 'sphere' or 'box', got {pair_filter!r}")
+        if contact_geometry not in (None, "deepest_point", "common_normal"):
+            raise ValueError(f"contact_geometry must be 'deepest_point' or 'common_normal', got {contact_geometry!r}")
+        settings = settings or NarrowphaseSettings()
+        if contact_geometry is not None:
+            settings = replace(settings, common_normal=contact_geometry == "common_normal")
         self.precision = precision
         self.snapshot = snapshot
         self.pair_filter = auto_pair_filter(model) if pair_filter == "auto" else pair_filter
@@ -177,7 +192,9 @@ class Solver:
         self.pairs = self._new_pairs(cap)
         self.contacts = ContactData(cap, self.device, geometry=not self.fused)
         self.walls = WallArrays(model.walls, n, self.device)
-        self.settings = settings or NarrowphaseSettings()
+        self.settings = settings
+        self.geometry_mode = "common_normal" if settings.common_normal else "deepest_point"
+        """The particle-particle contact geometry, ``"deepest_point"`` or ``"common_normal"``."""
         self.check_interval = int(check_interval)
         is_cuda = wp.get_device(self.device).is_cuda
         self.use_graph = is_cuda if use_graph is None else (bool(use_graph) and is_cuda)
@@ -196,6 +213,7 @@ class Solver:
         self._built = False
         self._last_grow_step: int | None = None
         self.diagnostics = Diagnostics()
+        self._radius_at_onset = False
         self.update_material()
 
     # ----------------------------------------------------------------------------------------------------- setup
@@ -204,6 +222,12 @@ class Solver:
         captured graph (the contact constants are baked into it)."""
         mat = self.model.material
         eff = mat.effective()
+        onset = mat.curvature_radius_update == "onset"
+        if onset != self._radius_at_onset:
+            # the kernels keep hist_rs only under the onset rule: start it clean whenever the rule changes
+            self.contacts.hist_rs.zero_()
+            self.walls.hist_rs.zero_()
+        self._radius_at_onset = onset
         self.law_pp: ContactLaw = make_contact_law(
             eff["E_star"],
             eff["G_star"],
@@ -213,6 +237,7 @@ class Solver:
             mat.curvature_radius_max,
             mat.clamp_tension,
             mat.rolling_friction,
+            onset,
         )
         self.law_pw: ContactLaw = make_contact_law(
             eff["E_star_wall"],
@@ -223,6 +248,7 @@ class Solver:
             mat.curvature_radius_max,
             mat.clamp_tension,
             mat.rolling_friction,
+            onset,
         )
         self._graph = None
 
@@ -304,8 +330,8 @@ class Solver:
     def _persistent_arrays(self, state: State) -> list[wp.array]:
         p, c, w = self.pairs, self.contacts, self.walls
         arrs = [state.x, state.x_res, state.q, state.v, state.w, state.f, state.t, state.dissipated]
-        arrs += [c.warm_a, c.warm_b, c.warm_flag, c.hist_xi, c.hist_es]
-        arrs += [w.point, w.velocity, w.active, w.hist_xi, w.hist_es, w.work]
+        arrs += [getattr(c, name) for name in PERSISTENT]
+        arrs += [w.point, w.velocity, w.active, w.hist_xi, w.hist_es, w.hist_rs, w.work]
         arrs += p.persistent_arrays()
         return arrs
 
@@ -471,6 +497,7 @@ class Solver:
             stats = self.contacts.stats.numpy()
             self.diagnostics.narrow_failures += int(stats[0] - stats0[0])
             self.diagnostics.narrow_fallbacks += int(stats[1] - stats0[1])
+            self.diagnostics.common_normal_unconverged += int(stats[2] - stats0[2])
             # pre-emptive growth keeps overflows (and their reruns) rare
             count = int(self.pairs.pair_count.numpy()[0])
             if count > PAIR_GROW_AT * self.pairs.capacity:

@@ -697,3 +697,41 @@ def random_overlapping_pairs(
     if return_info:
         return xa, qa, xb, qb, {"u": u, "t_touch": t, "approach": s}
     return xa, qa, xb, qb
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Common normal (minimum separation over directions)
+
+
+def support_value(d_body: np.ndarray, abc: np.ndarray, mn: np.ndarray) -> np.ndarray:
+    """Support function ``h(d) = max_{p in body} d . p`` [m] of a superquadric for body-frame directions ``d``
+    ``(..., 3)`` (any length: h is degree-1 homogeneous), by the closed form of the dual norm (Hoelder's
+    inequality, applied to the inner (x, y) power sum and then to the outer one):
+    ``h(d) = ((|a d_x|^m' + |b d_y|^m')^(n'/m') + |c d_z|^n')^(1/n')``, ``m' = m/(m-1)``, ``n' = n/(n-1)``.
+    ``abc`` ``(..., 3)``, ``mn`` ``(..., 2)``; float64. (``test_support_value_matches_sampling`` checks it
+    against the maximum over dense surface samples.)"""
+    d = np.asarray(d_body, dtype=np.float64)
+    abc = np.broadcast_to(np.asarray(abc, dtype=np.float64), d.shape)
+    mn = np.broadcast_to(np.asarray(mn, dtype=np.float64), d.shape[:-1] + (2,))
+    mq = mn[..., 0] / (mn[..., 0] - 1.0)
+    nq = mn[..., 1] / (mn[..., 1] - 1.0)
+    P, Q, R = (np.abs(abc[..., k] * d[..., k]) for k in range(3))
+    v = P**mq + Q**mq
+    return (v ** (nq / mq) + R**nq) ** (1.0 / nq)
+
+
+def separation(A: Body, B: Body, n: np.ndarray) -> np.ndarray:
+    """Separation of K pairs along directions ``n`` ``(K, P, 3)`` (world, unit) [m], ``(K, P)``:
+    ``o(n) = h_A(n) + h_B(-n) - n . (x_B - x_A)``, the overlap of the two bodies' projections on ``n`` (negative:
+    a gap). By the separating-axis theorem a pair overlaps iff o > 0 for every n; the minimum over n is the
+    penetration depth, and every stationary point of o is a common normal: there ``p_A - p_B = o(n) n`` for the
+    support points ``p_A`` of A in ``n`` and ``p_B`` of B in ``-n`` (the gradient of o is ``p_A - p_B``)."""
+    RA, RB = rotation_matrix(A.q), rotation_matrix(B.q)
+    na = np.einsum("kji,kpj->kpi", RA, n)  # R_A^T n
+    nb = np.einsum("kji,kpj->kpi", RB, -n)
+    d = B.x - A.x
+    return (
+        support_value(na, A.abc[:, None, :], A.mn[:, None, :])
+        + support_value(nb, B.abc[:, None, :], B.mn[:, None, :])
+        - np.einsum("kpi,ki->kp", n, d)
+    )

@@ -339,13 +339,21 @@ def _place(sA: Superquadric, RA: np.ndarray, sB: Superquadric, RB: np.ndarray, o
     return hi
 
 
-def _collide(device: str, rng: np.random.Generator) -> _Run:
-    """Run one random collision; see :func:`collisions` for the protocol."""
+def _collide(device: str, rng: np.random.Generator, conservative: bool = False) -> _Run:
+    """Run one random collision; see :func:`collisions` for the protocol. ``conservative``: the common-normal
+    contact geometry with the contact radius kept from the onset (``collisions_cn``)."""
     A = rng.choice([1.0 / 3.0, 1.0, 3.0], 2)
     B = rng.choice([4.0, 8.0], 2)
     shapes = [Superquadric.from_aspect(a, b, D_EQ) for a, b in zip(A, B)]
     run = _Run(f"A={A[0]:.3g},{A[1]:.3g} B={B[0]:g},{B[1]:g}")
-    mat = Material(density=RHO, youngs_modulus=E_COLLISION, poisson_ratio=0.2, restitution=1.0, friction=0.0)
+    mat = Material(
+        density=RHO,
+        youngs_modulus=E_COLLISION,
+        poisson_ratio=0.2,
+        restitution=1.0,
+        friction=0.0,
+        curvature_radius_update="onset" if conservative else "step",
+    )
     model = Model.from_shapes(shapes, material=mat, device=device, gravity=(0.0, 0.0, 0.0))
     q = rng.normal(size=(2, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -371,8 +379,9 @@ def _collide(device: str, rng: np.random.Generator) -> _Run:
     t_c = hertz_duration(mat.effective()["E_star"], 0.5 * mat.curvature_radius_max * r_v, m_star, v_imp)
     dt = min(0.1 * model.rayleigh_time_step(), t_c / 50.0)
     M = max(1, round(2.0e-5 / dt))
-    fine = Solver(model, dt, check_interval=1)
-    coarse = Solver(model, M * dt, check_interval=1)
+    geometry = "common_normal" if conservative else "deepest_point"
+    fine = Solver(model, dt, check_interval=1, contact_geometry=geometry)
+    coarse = Solver(model, M * dt, check_interval=1, contact_geometry=geometry)
     run.dt = dt
 
     mass = model.mass.numpy().astype(np.float64)
@@ -493,18 +502,33 @@ def collisions(device) -> list[_Run]:
     return [_collide(device, rng) for _ in range(N_CASES)]
 
 
-def test_collision_linear_momentum(collisions):
+@pytest.fixture(scope="module")
+def collisions_cn(device) -> list[_Run]:
+    """The same N_CASES collisions (same seed) with the conservative contact model: the common-normal geometry
+    (``Solver(contact_geometry="common_normal")``) and the contact radius kept from each contact's onset
+    (``Material(curvature_radius_update="onset")``)."""
+    rng = np.random.default_rng(20241213)
+    return [_collide(device, rng, conservative=True) for _ in range(N_CASES)]
+
+
+@pytest.fixture(params=["deepest_point", "common_normal"])
+def any_collisions(request) -> list[_Run]:
+    """Both contact models' collisions, for the checks that hold for each."""
+    return request.getfixturevalue("collisions" if request.param == "deepest_point" else "collisions_cn")
+
+
+def test_collision_linear_momentum(any_collisions):
     """Linear momentum sum m v is conserved to 1e-6 relative (to sum m |v|) after every step of every collision.
 
     Reference: Newton's third law; the pair kernel adds the same float32 force to one body and subtracts it from
     the other, so only the float32 rounding of v += dt f / m remains (<= eps32 / 2 relative per step and body,
     a random walk: ~sqrt(2 N) eps32 / 2 ~ 1e-6 for the few hundred contact steps)."""
-    for run in collisions:
+    for run in any_collisions:
         assert run.episodes >= 1, run.label
         assert run.dp <= 1.0e-6, (run.label, run.dp)
 
 
-def test_collision_angular_momentum(collisions):
+def test_collision_angular_momentum(any_collisions):
     """Angular momentum about the origin, sum m x cross v + R I R^T w, is conserved to 1e-5 relative (to
     sum m |x||v| + |I w|) after every step of every collision, once the float32 rounding of the position update
     is accounted for.
@@ -516,7 +540,7 @@ def test_collision_angular_momentum(collisions):
     step without any force; with constant v in free flight it is systematic (the increment is rounded to the
     same multiple of ulp(x) every step, a velocity error up to ulp(x) / (2 dt)). It is accumulated exactly from
     the stored states and subtracted; the uncorrected error is reported in the message."""
-    for run in collisions:
+    for run in any_collisions:
         assert run.dl <= 1.0e-5, (run.label, run.dl, "uncorrected", run.dl_raw)
 
 
@@ -527,8 +551,9 @@ def test_collision_angular_momentum(collisions):
     "clamped curvature radius R*); see the docstring",
 )
 def test_collision_energy(collisions):
-    """Total energy (translational + rotational kinetic + contact elastic 2/5 F delta) after every contact
-    episode and at the end is conserved to 1e-3 relative.
+    """Deepest-point model (MFiX's, the default): total energy (translational + rotational kinetic + contact
+    elastic 2/5 F delta) after every contact episode and at the end is conserved to 1e-3 relative. It is not
+    (strict xfail, causes below); the conservative model meets the bound (``test_collision_energy_common_normal``).
 
     Expected reference: symplectic Euler with a conservative force conserves a shadow energy; at zero overlap
     the error would be O((dt/t_c)^2), far below 1e-3 at >= 50 steps per contact.
@@ -552,8 +577,25 @@ def test_collision_energy(collisions):
     assert worst[0] <= 1.0e-3, worst
 
 
-def test_collision_narrow_phase_no_failures(collisions):
+def test_collision_energy_common_normal(collisions_cn):
+    """With the conservative contact model (common-normal geometry, contact radius kept from the onset) the total
+    energy (translational + rotational kinetic + contact elastic 2/5 F delta) after every contact episode and at
+    the end is conserved to 1e-3 relative, the issue's bound.
+
+    Reference: the overlap is then the separation ``h_A(n) + h_B(-n) - n . d`` at its stationary direction, whose
+    gradients with respect to the relative position and the rotations are the normal and the witness points'
+    lever arms (envelope theorem), and K is constant within a contact: the Hertz force is the gradient of
+    2/5 K delta^(5/2), and symplectic Euler conserves a shadow energy to O((dt/t_c)^2), below 1e-5 at >= 50 steps
+    per contact. What remains is float32: the witness points' offset floor (1e-5 of the size, where the
+    refinement stops short of its tolerance) and the position rounding of cause (3) above (~1e-4 at E = 1e10).
+    Measured (CPU): worst 2.4e-4 over the 12 cases, against 1.3e-3 for the deepest-point model on the same
+    collisions; with the float64 narrow phase the worst is below 1e-4."""
+    worst = max((abs(de), run.label, run.peak_overlap) for run in collisions_cn for de in run.de)
+    assert worst[0] <= 1.0e-3, worst
+
+
+def test_collision_narrow_phase_no_failures(any_collisions):
     """The narrow phase reports no failed contact solve in any collision step (Diagnostics.narrow_failures,
     summed over the fine and the coarse solver, rolled-back steps included)."""
-    for run in collisions:
+    for run in any_collisions:
         assert run.narrow_failures == 0, (run.label, run.narrow_failures)

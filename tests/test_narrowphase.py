@@ -15,9 +15,21 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import warp as wp
-from narrowphase_reference import contact_geometry, random_overlapping_pairs
+from narrowphase_reference import (
+    Body,
+    contact_geometry,
+    gauge,
+    gauge_grad,
+    random_overlapping_pairs,
+    rotation_matrix,
+    separation,
+    support_value,
+    surface_points,
+)
 from sqwarp.kernels.narrowphase import (
+    FLAG_CN_UNCONVERGED,
     FLAG_FALLBACK,
+    STAT_CN_UNCONVERGED,
     NarrowphaseSettings,
     launch_narrowphase,
     make_narrowphase_kernel,
@@ -186,6 +198,162 @@ def test_float64_tight_tolerance(device):
     assert c.stats.numpy()[0] == 0
     assert np.median(d_ov) < 1e-8 and d_ov.max() < 1.5e-7, f"overlap error {np.median(d_ov):.3g}, {d_ov.max():.3g}"
     assert ang.max() < 1e-5, f"normal error {ang.max():.3g} deg"
+
+
+def test_support_value_matches_sampling():
+    """The reference's closed-form support function (dual norm) is the maximum of d . p over the surface: it
+    bounds dense surface samples from above and exceeds their maximum only by the sampling gap, for each shape
+    class (4e5 samples of the signed-power parametrisation, whose spacing on a face of a B = 8 body is a few
+    percent of its size: the gap is second order in it, < 1e-3 of the size)."""
+    rng = np.random.default_rng(5)
+    eta, om = np.meshgrid(np.linspace(-np.pi / 2, np.pi / 2, 401), np.linspace(-np.pi, np.pi, 1000))
+    for A, B in CLASSES:
+        sq = Superquadric.from_aspect(A, B, 1.0)
+        abc, mn = np.array([sq.a, sq.b, sq.c]), np.array([sq.m, sq.n])
+        pts = surface_points(abc, mn, eta.ravel(), om.ravel())
+        d = rng.normal(size=(20, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        h = support_value(d, abc, mn)
+        h_s = (pts @ d.T).max(axis=0)
+        assert np.all(h >= h_s - 1e-12) and np.all(h - h_s < 1e-3 * abc.max()), (A, B, (h - h_s).max())
+
+
+COMMON_NORMAL = NarrowphaseSettings(common_normal=True)
+
+
+def _ring(n: np.ndarray, rho: float, k: int = 16) -> np.ndarray:
+    """``k`` unit directions at angle ``rho`` [rad] around each row of ``n`` ``(K, 3)`` -> ``(K, k, 3)``."""
+    e = np.where(np.abs(n[:, 2:3]) > 0.8, [[1.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]])
+    t1 = np.cross(n, e)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(n, t1)
+    a = np.linspace(0.0, 2.0 * np.pi, k, endpoint=False)
+    d = np.cos(rho) * n[:, None, :] + np.sin(rho) * (
+        np.cos(a)[None, :, None] * t1[:, None, :] + np.sin(a)[None, :, None] * t2[:, None, :]
+    )
+    return d / np.linalg.norm(d, axis=2, keepdims=True)
+
+
+def _common_normal_case(device, A, B):
+    """The refinement's output on the oracle's pairs of one class, and float64 quantities to check it by."""
+    s, (xa, qa, xb, qb), ref_dp, _, _ = oracle_case(A, B)
+    abc, mn = r32([s.a, s.b, s.c]), np.array([s.m, s.n])
+    pA, pB = Body.make(xa, qa, abc, mn), Body.make(xb, qb, abc, mn)
+    c = _run(s, s, xa, qa, xb, qb, device, settings=COMMON_NORMAL)
+    n = c.normal.numpy().astype(np.float64)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    r = c.point_a.numpy().astype(np.float64) - c.point_b.numpy().astype(np.float64)
+    return SimpleNamespace(
+        s=s,
+        abc=abc,
+        mn=mn,
+        A=pA,
+        B=pB,
+        c=c,
+        n=n,
+        ov=c.overlap.numpy().astype(np.float64),
+        o_n=separation(pA, pB, n[:, None, :])[:, 0],
+        o_dp=separation(pA, pB, ref_dp["normal"][:, None, :])[:, 0],
+        rt=np.linalg.norm(r - n * np.sum(r * n, axis=1, keepdims=True), axis=1),
+        amin=float(abc.min()),
+        size=2.0 * s.equivalent_radius,
+    )
+
+
+@pytest.mark.parametrize("A,B", CLASSES, ids=[_class_id(A, B) for A, B in CLASSES])
+def test_common_normal_against_reference(device, A, B):
+    """The common-normal refinement (``NarrowphaseSettings.common_normal``) on the oracle's 1,000 pairs per class,
+    checked in float64 numpy, independently of the Newton code, against what it guarantees for every shape:
+
+    * its overlap is the separation ``o(n) = h_A(n) + h_B(-n) - n . d`` at its normal
+      (``narrowphase_reference.separation``, closed-form support functions), within the issue's overlap bounds
+      (1 % or 1e-3 a_min);
+    * its points are the support points in +-n: on the surfaces (gauge 1 to 1e-4) with outward normals within
+      0.5 degree of +-n (float32 normals are good to ~1e-5 rad);
+    * it only goes downhill from the deepest points: o(n) does not exceed o at the float64 oracle's deepest-point
+      normal by more than the float32 resolution of o (1e-5 of the size: o is a difference of terms of the
+      size, rounded to ~1e-7 each, plus the normal's rounding);
+    * no failure (it never makes the deepest-point solve fail)."""
+    k = _common_normal_case(device, A, B)
+    assert k.c.stats.numpy()[0] == 0
+    assert np.all(k.c.status.numpy() == 1)
+    d_ov = np.abs(k.ov - k.o_n)
+    ok = (d_ov < 1e-2 * np.abs(k.o_n)) | (d_ov < 1e-3 * k.amin)
+    assert ok.all(), f"overlap vs o(n): worst {d_ov.max():.3e} (n bad {np.sum(~ok)})"
+    for body, p, sign in ((k.A, k.c.point_a.numpy(), 1.0), (k.B, k.c.point_b.numpy(), -1.0)):
+        R = rotation_matrix(body.q)
+        y = np.einsum("kji,kj->ki", R, p.astype(np.float64) - body.x)
+        assert np.abs(gauge(y, k.abc, k.mn) - 1.0).max() < 1e-4
+        g = np.einsum("kij,kj->ki", R, gauge_grad(y, k.abc, k.mn))
+        assert normal_angle_deg(g / np.linalg.norm(g, axis=1, keepdims=True), sign * k.n).max() < 0.5
+    assert np.all(k.o_n <= k.o_dp + 1e-5 * k.size), np.max(k.o_n - k.o_dp) / k.size
+
+
+_ROUND = [(A, B) for A, B in CLASSES if B <= 3.0]
+_BLOCKY = [(A, B) for A, B in CLASSES if B > 3.0]
+
+
+@pytest.mark.parametrize(
+    "A,B",
+    [pytest.param(A, B, id=_class_id(A, B)) for A, B in _ROUND]
+    + [
+        pytest.param(
+            A,
+            B,
+            id=_class_id(A, B),
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="blocky bodies (B >= 5): in 3-15 % of these pairs (overlaps up to 15 % of a_min, many "
+                "face-to-face) the refinement stops short of the common normal, o up to ~1 % above its nearby "
+                "minimum; see the docstring",
+            ),
+        )
+        for A, B in _BLOCKY
+    ],
+)
+def test_common_normal_is_stationary(device, A, B):
+    """The refinement finds the common normal: o is minimal at n (o on rings of directions 1e-2 and 1e-3 rad
+    around n is nowhere lower than at n by more than ring radius x (1 % of the overlap + 3e-5 of the size), the
+    first-order change of o that a gradient of that size, the tangential offset of the witness points at the
+    refinement's tolerance and float32 floor, would permit), and fewer than 1 % of the refinements stop short of
+    their tolerance (those, flagged, are left out of the ring test). (The witness points themselves are less well
+    determined than n and o: where o is flat in the point, two faces of low curvature, the refinement stops once
+    the overlap is converged, and the points' offset
+    can stay at ~10 % of the overlap for B = 3.)
+
+    Met for the ellipsoids and B = 3 (every pair). Not for B = 5 and 8 (strict xfail): near the face normal of a
+    nearly flat face o has a near-kink (h ~ |angle|^(B/(B-1))), the support point sweeps the face and the Newton
+    model of the offset is poor; measured (CPU), 3-15 % of the pairs stop short (the line search finds no
+    decrease of both o and the offset), with o up to 1.2 % (1.4e-3 a_min) above the minimum within 0.03 rad.
+    The overlap stays consistent and never rises above the deepest points' (previous test), and in the blocky
+    collisions of test_blocky.py (overlaps below 1 %) the model conserves energy to 3e-4."""
+    k = _common_normal_case(device, A, B)
+    short = (k.c.flags_numpy() & FLAG_CN_UNCONVERGED) != 0
+    assert short.sum() == k.c.stats.numpy()[STAT_CN_UNCONVERGED] and short.mean() < 0.01, short.sum()
+    allow = 1e-2 * k.ov + 3e-5 * k.size
+    for rho in (1e-2, 1e-3):
+        o_ring = separation(k.A, k.B, _ring(k.n, rho)).min(axis=1)
+        bad = (o_ring < k.o_n - rho * allow) & ~short
+        assert not bad.any(), f"not a local minimum at {rho} rad ({bad.sum()} pairs)"
+
+
+def test_common_normal_sphere_limit(device):
+    """Spheres: the common normal is the centre line, so the refinement keeps the deepest points' exact result
+    (overlap r_a + r_b - |d|, normal d / |d|, to 1e-6 relative to the radius as in the float32 sphere test)."""
+    rng = np.random.default_rng(8)
+    K = 300
+    ra, rb = 1.0, 0.6
+    u = rng.normal(size=(K, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    xb = u * ((ra + rb) - rng.uniform(1e-3, 0.3, K))[:, None]
+    q = rng.normal(size=(2 * K, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    sa, sb = Superquadric(ra, ra, ra, 2, 2), Superquadric(rb, rb, rb, 2, 2)
+    c = _run(sa, sb, np.zeros((K, 3)), q[:K], xb, q[K:], device, settings=COMMON_NORMAL)
+    d32 = r32(xb)
+    dist = np.linalg.norm(d32, axis=1)
+    assert np.abs(c.overlap.numpy() - (ra + float(np.float32(rb)) - dist)).max() < 1e-6 * ra
+    assert np.abs(c.normal.numpy() - d32 / dist[:, None]).max() < 1e-6
 
 
 @pytest.mark.parametrize("precision", PRECISIONS)

@@ -51,6 +51,7 @@ def material_from_config(cfg: Config) -> Material:
         clamp_tension=m["clamp_tension"],
         curvature_radius_min=m["curvature_radius_min"],
         curvature_radius_max=m["curvature_radius_max"],
+        curvature_radius_update=m["curvature_radius_update"],
         rolling_friction=m["rolling_friction"],
     )
 
@@ -168,6 +169,7 @@ def build_system(
         capacity=capacity,
         precision=sol["narrowphase_precision"],
         pair_filter=sol["pair_filter"],
+        contact_geometry=sol["contact_geometry"],
     )
     return model, state, solver
 
