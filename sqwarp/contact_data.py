@@ -21,11 +21,11 @@ class ContactData:
     solver's fused contact kernel) ``normal``, ``point_a``, ``point_b``, ``radii`` and ``info`` are empty.
 
     Geometry outputs of the narrow phase (valid where ``status == 1``): ``normal`` (vec3, from the pair's first
-    particle i to j), ``overlap`` [m], ``point_a``/``point_b`` (the deepest points on i and j, world frame [m]),
-    ``radii`` (vec2, curvature radii of i and j at their points [m], unclamped), ``info`` (int32: bits 0-2 the
-    flags, bit 0 fallback used, bit 1 failed, bit 2 common-normal refinement short of its tolerance; bits 3 and up
-    the Newton iterations of both solves; read them with
-    :meth:`flags_numpy` and :meth:`iterations_numpy`).
+    particle i to j), ``overlap`` [m], ``point_a``/``point_b`` (the deepest points on i and j, or with the
+    common-normal option their support points in +-normal; world frame [m]), ``radii`` (vec2, curvature radii of
+    i and j at their points [m], unclamped), ``info`` (int32: bits 0-2 the flags, bit 0 fallback used, bit 1
+    failed, bit 2 common-normal refinement short of its tolerance; bits 3 and up the Newton iterations of both
+    solves; read them with :meth:`flags_numpy` and :meth:`iterations_numpy`).
     Contact law output: ``normal_force`` [N] and ``elastic``, the contact's elastic energy [J] (Hertz 2/5 F_e delta
     plus the tangential spring energy; 0 where not touching; ``Solver.pair_elastic_energy``).
     Persistent: ``warm_a``/``warm_b`` (last deepest points in each body's frame [m]), ``warm_flag`` (bit 0:
