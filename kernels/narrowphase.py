@@ -68,7 +68,7 @@ FLAG_CN_UNCONVERGED = 4
 INFO_ITER_SHIFT = 3
 
 # Counters in the ``stats`` array (int32): failures after fallback, fallbacks run, and common-normal refinements
-# that did not converge (their pair keeps the deepest-point geometry).
+# that stopped short of their tolerance (their pair keeps the last iterate).
 STAT_FAILURES = 0
 STAT_FALLBACKS = 1
 STAT_CN_UNCONVERGED = 2
@@ -96,7 +96,8 @@ class NarrowphaseSettings:
     """Newton iterations of the common-normal refinement."""
     common_normal_tol: float = 1.0e-3
     """Convergence of the refinement: tangential offset of the two witness points below this fraction of the
-    overlap (plus the precision's resolution of the contact points)."""
+    overlap (plus the precision's resolution of the contact points), or a predicted change of the overlap below
+    1e-3 of this fraction of it."""
 
 
 # Round-off allowance of one evaluation of the objective f = N_B, relative to |f| (about 8 ulp): the Armijo test
@@ -603,8 +604,9 @@ def make_pair_geometry(
                 if dc > scalar(0.0) and _finite3(rc) == 1:
                     # the common-normal geometry: p_A - p_B = delta n (to the tolerance), so the midpoint
                     # force's line of action passes through both witness points. An unconverged refinement's
-                    # last iterate is still nearer to it than the deepest points (the line search only accepts
-                    # decreases of the offset), and switching geometries between steps would make delta jump.
+                    # last iterate is kept too: its separation is no larger than along the deepest points' normal
+                    # (the line search only accepts decreases of o and of the offset), and switching geometries
+                    # between steps would make delta jump.
                     ya = yc
                     yb = zc
                     n = nc
