@@ -586,10 +586,11 @@ def test_collision_energy_common_normal(collisions_cn):
     gradients with respect to the relative position and the rotations are the normal and the witness points'
     lever arms (envelope theorem), and K is constant within a contact: the Hertz force is the gradient of
     2/5 K delta^(5/2), and symplectic Euler conserves a shadow energy to O((dt/t_c)^2), below 1e-5 at >= 50 steps
-    per contact. What remains is float32: the witness points' offset floor (1e-5 of the size, where the
-    refinement stops short of its tolerance) and the position rounding of cause (3) above (~1e-4 at E = 1e10).
-    Measured (CPU): worst 2.7e-4 over the 12 cases, against 1.8e-3 for the deepest-point model on the same
-    collisions; with the float64 narrow phase the worst is below 1e-4."""
+    per contact. What remains is the refinement's stopping rule: it stops once the overlap has converged, which
+    can leave the witness points' tangential offset (the lever arms' error) at a few percent of the overlap, plus
+    the position rounding of cause (3) above (~1e-4 at E = 1e10). Measured (CPU): worst 2.7e-4 over the 12 cases,
+    the same with the float64 narrow phase (so not round-off), against 1.8e-3 for the deepest-point model on the
+    same collisions."""
     worst = max((abs(de), run.label, run.peak_overlap) for run in collisions_cn for de in run.de)
     assert worst[0] <= 1.0e-3, worst
 
