@@ -61,8 +61,8 @@ class Diagnostics:
     narrow_fallbacks: int = 0
     """Pair solves that needed the homotopy fallback (summed over steps)."""
     common_normal_unconverged: int = 0
-    """Contacts whose common-normal refinement (``NarrowphaseSettings.common_normal``) did not converge and which
-    kept their deepest-point geometry (summed over steps)."""
+    """Contacts whose common-normal refinement (``NarrowphaseSettings.common_normal``) stopped short of its
+    tolerance and kept its last iterate (summed over steps)."""
 
 
 @wp.kernel(enable_backward=False)
