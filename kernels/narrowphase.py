@@ -581,10 +581,10 @@ def make_pair_geometry(
         warm_b[p] = wp.vec3(yb)
         conv = ca * cb
         warm_flag[p] = ca | (cb << 1)
-        NA0, gA0 = spec.gauge_grad(ya, sA, eA)
-        NB0, gB0 = spec.gauge_grad(yb, sB, eB)
-        na = RA * wp.normalize(gA0)
-        nb = RB * wp.normalize(gB0)
+        NA, gA, HA = spec.gauge_hess(ya, sA, eA)
+        NB, gB, HB = spec.gauge_hess(yb, sB, eB)
+        na = RA * wp.normalize(gA)
+        nb = RB * wp.normalize(gB)
         n = wp.normalize(na - nb)
         pa = XA + RA * ya
         pb = XB + RB * yb
@@ -607,17 +607,16 @@ def make_pair_geometry(
                     # last iterate is kept too: its separation is no larger than along the deepest points' normal
                     # (the line search only accepts decreases of o and of the offset), and switching geometries
                     # between steps would make delta jump.
-                    ya = yc
-                    yb = zc
                     n = nc
                     pa = XA + RA * yc
                     pb = pa - rc
                     delta = dc
+                    # the curvature radii at the new points
+                    NA, gA, HA = spec.gauge_hess(yc, sA, eA)
+                    NB, gB, HB = spec.gauge_hess(zc, sB, eB)
                 if cc == 0:
                     fl = fl | FLAG_CN_UNCONVERGED
                     wp.atomic_add(stats, STAT_CN_UNCONVERGED, 1)
-        NA, gA, HA = spec.gauge_hess(ya, sA, eA)
-        NB, gB, HB = spec.gauge_hess(yb, sB, eB)
         if conv == 0 and touching:
             # a failure matters only where the result is used as a contact; an unconverged solve of a separated
             # pair is continued from its warm start next step

@@ -242,9 +242,7 @@ def _common_normal_case(device, A, B):
     c = _run(s, s, xa, qa, xb, qb, device, settings=COMMON_NORMAL)
     n = c.normal.numpy().astype(np.float64)
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    r = c.point_a.numpy().astype(np.float64) - c.point_b.numpy().astype(np.float64)
     return SimpleNamespace(
-        s=s,
         abc=abc,
         mn=mn,
         A=pA,
@@ -254,7 +252,6 @@ def _common_normal_case(device, A, B):
         ov=c.overlap.numpy().astype(np.float64),
         o_n=separation(pA, pB, n[:, None, :])[:, 0],
         o_dp=separation(pA, pB, ref_dp["normal"][:, None, :])[:, 0],
-        rt=np.linalg.norm(r - n * np.sum(r * n, axis=1, keepdims=True), axis=1),
         amin=float(abc.min()),
         size=2.0 * s.equivalent_radius,
     )
