@@ -4,7 +4,7 @@
 #   tests  : the test suite on CUDA, one pytest per file
 #   all    : the throughput study in one call (1e4, 23,000 fused and two-kernel, 1e5, 1e6 with the host snapshot),
 #            with kernel profiles of the small cases
-#   extra  : N = 1e7, the float64 narrow phase at 1e5, whole short-column cases timed
+#   extra  : N = 1e7, the float64 narrow phase at 1e5, the conservative option at 1e5, short-column cases timed
 #   bench  : throughput at N = 1e4, 1e5 (+ the example_dem baseline); bench1m: N = 1e6
 #   bench1m_host: N = 1e6 with the rollback snapshot in pinned host memory (device memory per particle)
 #   bench1e7: N = 1e7, A1-B2 (memory, it runs)
@@ -90,6 +90,9 @@ case "$1" in
       --settle-steps 1000 --snapshot host 2>&1 | grep -v "^Module \|took" | tee -a "$L"
     timeout $(left) python3 bench/throughput.py --device cuda:0 --out "$OUT" --n 100000 --shapes A1-B2 A1-B5 A3-B2 \
       --steps 500 --settle-steps 6000 --precision float64 2>&1 | grep -v "^Module \|took" | tee -a "$L"
+    # the conservative contact option's cost against the default, on the same settled A1-B5 bed size
+    timeout $(left) python3 bench/throughput.py --device cuda:0 --out "$OUT" --n 100000 --shapes A1-B5 --steps 500 \
+      --settle-steps 15000 --conservative 2>&1 | grep -v "^Module \|took" | tee -a "$L"
     for c in ${CASES:-short_A1_B2 short_A1_B5}; do
       t0=$(date +%s.%N)
       timeout $(left) python3 -m sqwarp.cli run configs/study/$c.toml --out /tmp/runs/$c --device cuda:0 \
