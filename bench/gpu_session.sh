@@ -56,9 +56,10 @@ case "$1" in
   all)
     # the whole throughput study in one call, most important first, each case's JSON written as it finishes (a
     # call cut short keeps what finished; BUDGET seconds in all, so the results are bundled before the call's
-    # limit): the baseline and N = 1e4 A1-B2 (the ratio), N = 1e6 for the three shapes with the snapshot on the
-    # host (the 2e8 and 1 kB targets), the tall column's size (10,000 steps/s), the other 1e4 shapes, 1e5, and
-    # the two-kernel path; the small cases also profile their kernels (--profile)
+    # limit): the baseline and N = 1e4 A1-B2 (the ratio); N = 1e6 for the three shapes with the snapshot on the
+    # host (the 2e8 and 1 kB targets; A1-B5 and A3-B2 first, settled 15,000 steps, not yet measured dense); the
+    # tall column's size (10,000 steps/s), the other 1e4 shapes, 1e5, and the two-kernel path; the small cases
+    # also profile their kernels (--profile)
     end=$(( $(date +%s) + ${BUDGET:-540} ))
     L="$OUT/bench_all.log"
     : > "$L"
@@ -71,8 +72,8 @@ case "$1" in
     B --n 10000 --shapes A1-B2 --steps 500 --settle-steps 6000 --profile 200 --baseline .gpu/example_dem.py
     # 6,000 settling steps settle the A1-B2 lattice only; the blockier and elongated ones start taller (session 3:
     # 2.0 and 0.2 contacts per particle after 6,000 steps, 3.5 and 2.8 when settled)
-    B --n 1000000 --shapes A1-B2 --steps 200 --settle-steps 6000 --snapshot host
     B --n 1000000 --shapes A1-B5 A3-B2 --steps 200 --settle-steps 15000 --snapshot host
+    B --n 1000000 --shapes A1-B2 --steps 200 --settle-steps 6000 --snapshot host
     B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 --profile 200
     B --n 10000 --shapes A1-B5 A3-B2 --steps 500 --settle-steps 15000 --profile 200
     B --n 100000 --shapes A1-B2 --steps 500 --settle-steps 6000 --profile 100
