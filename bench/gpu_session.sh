@@ -91,7 +91,7 @@ case "$1" in
       --settle-steps 1000 --snapshot host 2>&1 | grep -v "^Module \|took" | tee -a "$L"
     timeout $(left) python3 bench/throughput.py --device cuda:0 --out "$OUT" --n 100000 --shapes A1-B2 A1-B5 A3-B2 \
       --steps 500 --settle-steps 6000 --precision float64 2>&1 | grep -v "^Module \|took" | tee -a "$L"
-    # the conservative contact option's cost against the default, on the same settled A1-B5 bed size
+    # the conservative contact option's cost; the default on the same bed (1e5 A1-B5, 15,000 settling steps) is in all
     timeout $(left) python3 bench/throughput.py --device cuda:0 --out "$OUT" --n 100000 --shapes A1-B5 --steps 500 \
       --settle-steps 15000 --conservative 2>&1 | grep -v "^Module \|took" | tee -a "$L"
     for c in ${CASES:-short_A1_B2 short_A1_B5}; do
