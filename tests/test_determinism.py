@@ -30,13 +30,12 @@ def _probe(a: wp.array(dtype=float)):
     a[0] = 1.0
 
 
-def _bed(device: str, *, perturb: float = 0.0, deterministic: bool = False, perturb_every_step: float = 0.0):
-    """The dense run; ``perturb`` scales the initial positions by ``1 + perturb``; ``perturb_every_step`` scales
-    every coordinate by ``1 +- perturb_every_step`` (random signs, fixed seed) after every step."""
+def _bed(device: str, *, deterministic: bool = False, perturb_every_step: float = 0.0):
+    """The dense run; ``perturb_every_step`` scales every coordinate by ``1 +- perturb_every_step`` (random signs,
+    fixed seed) after every step."""
     s = Superquadric.from_aspect(1.0, 5.0, 0.01)
     lo, hi = (0.0, 0.0, 0.0), (0.06, 0.06, 0.08)
     x, q = lattice_pack(s, lo, hi, count=100, rng=1, orientation="random", spacing_factor=1.02, jitter=0.5)
-    x = x * (1.0 + perturb)
     mat = Material(density=2500.0, youngs_modulus=5.0e6, poisson_ratio=0.3, restitution=0.3, wall_restitution=0.3)
     model = Model.from_shapes([s] * len(x), material=mat, device=device, walls=box_walls(lo, hi))
     st = State(len(x), device)
