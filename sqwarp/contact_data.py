@@ -61,16 +61,27 @@ class ContactData:
         self.hist_xi = wp.zeros(cap, dtype=wp.vec3, device=d)
         self.hist_es = wp.zeros(cap, dtype=float, device=d)
         self.hist_rs = wp.zeros(cap, dtype=float, device=d)
-        # one scratch buffer (12 bytes per slot, the largest persistent element) for the remap gather, reused
-        # for each persistent array in turn through typed views of the same memory: 12 instead of 44 bytes per
-        # slot for the previous build's copies
-        self._scratch = wp.zeros(cap, dtype=wp.vec3, device=d)
-        self._views = {
-            wp.vec3: self._scratch,
-            wp.float32: wp.array(ptr=self._scratch.ptr, dtype=wp.float32, shape=(cap,), device=d),
-            wp.int32: wp.array(ptr=self._scratch.ptr, dtype=wp.int32, shape=(cap,), device=d),
-            wp.vec2: wp.array(ptr=self._scratch.ptr, dtype=wp.vec2, shape=(cap,), device=d),
+        # one 4-byte-per-slot scratch buffer for the remap gather, reused for every persistent array in turn:
+        # vec3 and vec2 arrays go through it one component at a time (strided float32 views of each component),
+        # so the previous build's copies cost 4 bytes per slot instead of 12 (or 44 for a copy of each array)
+        self._scratch = wp.zeros(cap, dtype=wp.float32, device=d)
+        self._scratch_int = wp.array(ptr=self._scratch.ptr, dtype=wp.int32, shape=(cap,), device=d)
+        self._components = {
+            name: self._component_views(getattr(self, name)) for name in PERSISTENT + OUTPUTS + GEOMETRY
         }
+
+    def _component_views(self, a: wp.array) -> list[wp.array]:
+        """``a`` itself for a scalar array, else a strided float32 view of each vector component (same memory)."""
+        if a.dtype in (wp.float32, wp.int32):
+            return [a]
+        k = {wp.vec3: 3, wp.vec2: 2}[a.dtype]
+        size = 4 * k
+        return [
+            wp.array(ptr=a.ptr + 4 * c, dtype=wp.float32, shape=a.shape, strides=(size,), device=self.device)
+            if a.shape[0]
+            else wp.zeros(0, dtype=wp.float32, device=self.device)
+            for c in range(k)
+        ]
 
     def _slot_names(self, outputs: bool) -> tuple[str, ...]:
         return PERSISTENT + ((OUTPUTS + (GEOMETRY if self.geometry else ())) if outputs else ())
@@ -98,10 +109,10 @@ class ContactData:
         from sqwarp.kernels.broadphase import gather_pair_data
 
         for name in self._slot_names(outputs):
-            a = getattr(self, name)
-            tmp = self._views[a.dtype]
-            wp.copy(tmp, a)
-            gather_pair_data(pairs, tmp, a)
+            for a in self._components[name]:
+                tmp = self._scratch_int if a.dtype == wp.int32 else self._scratch
+                wp.copy(tmp, a)
+                gather_pair_data(pairs, tmp, a)
 
     def arrays(self) -> dict[str, wp.array]:
         """Every per-slot array by name."""

@@ -249,6 +249,43 @@ def test_remap_and_gather(device):
     assert not gi[k_new:].any() and not gf[k_new:].any() and not gv[k_new:].any()
 
 
+@pytest.mark.parametrize("geometry", [False, True])
+def test_contact_data_carry_over(device, geometry):
+    """Reference: pair identities, as above. ``ContactData.carry_over`` re-indexes every persistent array (and
+    with ``outputs`` the outputs and geometry) through one 4-byte scratch buffer, vec3 and vec2 arrays one
+    component at a time: each array must equal the float64 numpy gather ``old[remap]`` (zero for new pairs and
+    unused slots) exactly, since it is a copy, and no array may leak into another through the shared scratch."""
+    from sqwarp.contact_data import GEOMETRY, OUTPUTS, PERSISTENT, ContactData
+
+    rng = np.random.default_rng(9)
+    x0, r = make_pack(rng, 400)
+    n = len(x0)
+    xa = wp.array(x0, dtype=wp.vec3, device=device)
+    ra = wp.array(r, dtype=wp.float32, device=device)
+    pl = PairList(n, 8 * n, 0.1, device)
+    pl.build(xa, ra, float(r.max()))
+    cd = ContactData(pl.capacity, device, geometry=geometry)
+    names = PERSISTENT + OUTPUTS + (GEOMETRY if geometry else ())
+    old = {}
+    for k, name in enumerate(names):
+        a = getattr(cd, name)
+        shape = a.numpy().shape
+        # distinct values per array, slot and component (exact in float32 and int32)
+        vals = (k + 1) * 100000 + np.arange(np.prod(shape)).reshape(shape) % 99991
+        old[name] = vals.astype(a.numpy().dtype)
+        a.assign(old[name])
+    xa.assign((x0 + rng.uniform(-0.15, 0.15, x0.shape)).astype(np.float32))
+    pl.build(xa, ra, float(r.max()))
+    remap = pl.remap.numpy()
+    k_new = len(pl.pairs_numpy())
+    live = (np.arange(pl.capacity) < k_new) & (remap >= 0)
+    assert 0 < live.sum() < k_new
+    cd.carry_over(pl, outputs=True)
+    for name in names:
+        exp = np.where(live.reshape((-1,) + (1,) * (old[name].ndim - 1)), old[name][np.maximum(remap, 0)], 0)
+        np.testing.assert_array_equal(getattr(cd, name).numpy(), exp, err_msg=name)
+
+
 def test_displacement_check(device):
     """Reference: the rebuild criterion max_i |x_i - x_ref_i| > skin / 2. Displacements of 0.49 and 0.51 skin
     are 1e-3 m from the threshold (skin 0.1 m), far above float32 round-off of positions of order 10 m
