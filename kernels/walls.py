@@ -209,8 +209,10 @@ class WallArrays:
         n = particle_count * W
         self.hist_xi = wp.zeros(n, dtype=wp.vec3, device=device)
         self.hist_es = wp.zeros(n, dtype=float, device=device)
-        self.hist_rs = wp.zeros(n, dtype=float, device=device)
-        """Contact radius R* kept from each contact's onset (``Material.curvature_radius_update = "onset"``) [m]."""
+        self._n = n
+        self.hist_rs = wp.zeros(0, dtype=float, device=device)
+        """Contact radius R* kept from each contact's onset (``Material.curvature_radius_update = "onset"``) [m],
+        shape (N * W,) under that rule (:meth:`set_onset_radius`), else empty (the kernel touches it only then)."""
         self.contact = wp.zeros(n, dtype=wp.int32, device=device)
         self.normal_force = wp.zeros(n, dtype=float, device=device)
         self.elastic = wp.zeros(n, dtype=float, device=device)
@@ -219,6 +221,10 @@ class WallArrays:
         # a model without walls launches over a zero-length view so the kernel loop does nothing
         if self.count == 0:
             self.point = self.point[:0]
+
+    def set_onset_radius(self, on: bool) -> None:
+        """Allocate (``on``) or release ``hist_rs``, zeroed either way (host-side; recapture a graph after it)."""
+        self.hist_rs = wp.zeros(self._n if on else 0, dtype=float, device=self.device)
 
 
 def launch_wall_forces(kernel, model, state, walls: WallArrays, law: ContactLaw, dt: float) -> None:

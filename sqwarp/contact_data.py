@@ -31,15 +31,17 @@ class ContactData:
     Persistent: ``warm_a``/``warm_b`` (last deepest points in each body's frame [m]), ``warm_flag`` (bit 0:
     warm_a is a converged solution, bit 1: warm_b is), ``hist_xi`` (tangential spring displacement, world frame
     [m]), ``hist_es`` (its energy [J]), ``hist_rs`` (the contact radius R* of a contact that keeps its onset value,
-    ``Material.curvature_radius_update = "onset"``, 0 for none [m]).
+    ``Material.curvature_radius_update = "onset"``, 0 for none [m]; allocated only with ``onset_radius``, else
+    empty: the kernels touch it only under that rule, and 4 bytes per slot are saved otherwise).
     ``stats`` (int32, 4): failures after fallback, fallbacks run, unconverged common-normal refinements, (reserved),
     cumulative until reset.
     """
 
-    def __init__(self, capacity: int, device: str, *, geometry: bool = True) -> None:
+    def __init__(self, capacity: int, device: str, *, geometry: bool = True, onset_radius: bool = False) -> None:
         self.device = device
         self.capacity = int(capacity)
         self.geometry = bool(geometry)
+        self.onset_radius = bool(onset_radius)
         self._alloc(self.capacity)
         self.stats = wp.zeros(4, dtype=wp.int32, device=device)
 
@@ -60,7 +62,7 @@ class ContactData:
         self.warm_flag = wp.zeros(cap, dtype=wp.int32, device=d)
         self.hist_xi = wp.zeros(cap, dtype=wp.vec3, device=d)
         self.hist_es = wp.zeros(cap, dtype=float, device=d)
-        self.hist_rs = wp.zeros(cap, dtype=float, device=d)
+        self.hist_rs = wp.zeros(cap if self.onset_radius else 0, dtype=float, device=d)
         # one 4-byte-per-slot scratch buffer for the remap gather, reused for every persistent array in turn:
         # vec3 and vec2 arrays go through it one component at a time (strided float32 views of each component),
         # so the previous build's copies cost 4 bytes per slot instead of 12 (or 44 for a copy of each array)
@@ -83,8 +85,20 @@ class ContactData:
             for c in range(k)
         ]
 
+    def persistent_names(self) -> tuple[str, ...]:
+        """Names of the persistent arrays allocated (``PERSISTENT`` less ``hist_rs`` without ``onset_radius``)."""
+        return tuple(n for n in PERSISTENT if n != "hist_rs" or self.onset_radius)
+
+    def set_onset_radius(self, on: bool) -> None:
+        """Allocate (``on``) or release ``hist_rs``, zeroed either way: a change of the curvature-radius rule starts
+        every contact's kept radius clean. Host-side and allocating, like :meth:`grow` (a captured graph that
+        refers to the old array must be recaptured)."""
+        self.onset_radius = bool(on)
+        self.hist_rs = wp.zeros(self.capacity if self.onset_radius else 0, dtype=float, device=self.device)
+        self._components["hist_rs"] = self._component_views(self.hist_rs)
+
     def _slot_names(self, outputs: bool) -> tuple[str, ...]:
-        return PERSISTENT + ((OUTPUTS + (GEOMETRY if self.geometry else ())) if outputs else ())
+        return self.persistent_names() + ((OUTPUTS + (GEOMETRY if self.geometry else ())) if outputs else ())
 
     def grow(self, capacity: int) -> None:
         """Reallocate to another capacity (larger, or smaller after :meth:`PairList.shrink`), keeping the persistent

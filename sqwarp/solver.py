@@ -26,7 +26,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import warp as wp
 
-from sqwarp.contact_data import PERSISTENT, ContactData
+from sqwarp.contact_data import ContactData
 from sqwarp.contacts import PairList
 from sqwarp.kernels.contact_force import (
     ContactLaw,
@@ -224,9 +224,10 @@ class Solver:
         eff = mat.effective()
         onset = mat.curvature_radius_update == "onset"
         if onset != self._radius_at_onset:
-            # the kernels keep hist_rs only under the onset rule: start it clean whenever the rule changes
-            self.contacts.hist_rs.zero_()
-            self.walls.hist_rs.zero_()
+            # the kernels keep hist_rs only under the onset rule (and it is allocated only then): start it clean
+            # whenever the rule changes
+            self.contacts.set_onset_radius(onset)
+            self.walls.set_onset_radius(onset)
         self._radius_at_onset = onset
         self.law_pp: ContactLaw = make_contact_law(
             eff["E_star"],
@@ -330,7 +331,7 @@ class Solver:
     def _persistent_arrays(self, state: State) -> list[wp.array]:
         p, c, w = self.pairs, self.contacts, self.walls
         arrs = [state.x, state.x_res, state.q, state.v, state.w, state.f, state.t, state.dissipated]
-        arrs += [getattr(c, name) for name in PERSISTENT]
+        arrs += [getattr(c, name) for name in c.persistent_names()]
         arrs += [w.point, w.velocity, w.active, w.hist_xi, w.hist_es, w.hist_rs, w.work]
         arrs += p.persistent_arrays()
         return arrs
@@ -338,7 +339,7 @@ class Solver:
     def _snapshot(self, state: State) -> tuple[list[wp.array], list[wp.array]]:
         # block-start copies for rollback; buffers are allocated once per (state, capacity)
         arrs = self._persistent_arrays(state)
-        key = (id(state), self.pairs.capacity)
+        key = (id(state), self.pairs.capacity, self._radius_at_onset)  # hist_rs exists under the onset rule only
         if getattr(self, "_snap_key", None) != key:
             if self.snapshot == "host" and wp.get_device(self.device).is_cuda:
                 self._snap = [wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=True) for a in arrs]
@@ -428,7 +429,9 @@ class Solver:
                 cap = max(64, int(1.5 * count) + 16)
                 if cap < self.pairs.capacity:
                     self.pairs = self._new_pairs(cap)
-                    self.contacts = ContactData(cap, self.device, geometry=not self.fused)
+                    self.contacts = ContactData(
+                        cap, self.device, geometry=not self.fused, onset_radius=self._radius_at_onset
+                    )
                     self._graph = None
                     self.rebuild_pairs(state)
 

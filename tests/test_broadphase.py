@@ -264,8 +264,11 @@ def test_contact_data_carry_over(device, geometry):
     ra = wp.array(r, dtype=wp.float32, device=device)
     pl = PairList(n, 8 * n, 0.1, device)
     pl.build(xa, ra, float(r.max()))
-    cd = ContactData(pl.capacity, device, geometry=geometry)
-    names = PERSISTENT + OUTPUTS + (GEOMETRY if geometry else ())
+    # the two-kernel layout (geometry) with the onset-radius history, the fused one without it
+    cd = ContactData(pl.capacity, device, geometry=geometry, onset_radius=geometry)
+    assert cd.hist_rs.shape[0] == (pl.capacity if geometry else 0)
+    assert cd.persistent_names() == (PERSISTENT if geometry else tuple(n for n in PERSISTENT if n != "hist_rs"))
+    names = cd.persistent_names() + OUTPUTS + (GEOMETRY if geometry else ())
     old = {}
     for k, name in enumerate(names):
         a = getattr(cd, name)

@@ -48,6 +48,42 @@ def test_overflow_rollback_reproduces_large_capacity_run(device):
         assert np.abs(a - b).max() < 1e-5
 
 
+def test_onset_radius_history_allocated_carried_and_released(device):
+    """The onset rule's kept contact radii (``hist_rs``, allocated only under that rule) go through every
+    pair-list event: the overflowing run of the test above under ``curvature_radius_update = "onset"`` rolls back,
+    grows and reruns, and must equal the run with a large capacity (bit for bit on the CPU, float32 round-off
+    growth elsewhere, as above), with kept radii actually stored. Switching the rule off releases the array (4
+    bytes per slot and per particle-wall entry, by the solver's own memory report) and the run goes on."""
+    from dataclasses import replace
+
+    runs = []
+    for cap in (4, 4000):
+        model, st = _pack(device, spacing=1.6)
+        model.material = replace(model.material, curvature_radius_update="onset")
+        solver = Solver(model, 2.0e-5, capacity=cap, check_interval=1000)
+        solver.simulate(st, 3000)
+        runs.append((model, st, solver))
+    (model, st, small), (_, st2, big) = runs
+    assert small.diagnostics.rollbacks >= 1 and big.diagnostics.rollbacks == 0
+    a, b = st.x.numpy(), st2.x.numpy()
+    if device == "cpu":
+        assert np.array_equal(a, b)
+    else:
+        assert np.abs(a - b).max() < 1e-5
+    assert small.contacts.hist_rs.shape[0] == small.pairs.capacity
+    assert np.count_nonzero(small.contacts.hist_rs.numpy()) > 0
+    assert small.walls.hist_rs.shape[0] == model.particle_count * len(model.walls)
+    before = small.memory_report(st)
+    model.material = replace(model.material, curvature_radius_update="step")
+    small.update_material()
+    after = small.memory_report(st)
+    assert small.contacts.hist_rs.shape[0] == 0 and small.walls.hist_rs.shape[0] == 0
+    assert before["contacts"] - after["contacts"] == 4 * small.pairs.capacity
+    assert before["walls"] - after["walls"] == 4 * model.particle_count * len(model.walls)
+    small.simulate(st, 200)
+    assert np.isfinite(st.x.numpy()).all()
+
+
 def test_nan_state_stops_and_restores(device):
     """A non-finite particle state (here a NaN velocity injected between blocks) stops the run with
     SimulationError naming the step range, and the state is restored to the start of the failing block
