@@ -62,7 +62,7 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
         f: wp.array(dtype=wp.vec3),
         torque: wp.array(dtype=wp.vec3),
         dissipated: wp.array(dtype=wp.float64),
-        wall_contact: wp.array(dtype=wp.int32),
+        wall_contact: wp.array(dtype=wp.int8),
         wall_normal_force: wp.array(dtype=float),
         wall_elastic: wp.array(dtype=float),
         wall_work: wp.array(dtype=wp.float64),
@@ -153,7 +153,7 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
                     hist_rs[h] = 0.0
                 wall_normal_force[h] = 0.0
                 wall_elastic[h] = 0.0
-            wall_contact[h] = touching
+            wall_contact[h] = wp.int8(touching)
         if nw > 0:
             wp.atomic_add(f, i, fsum)
             wp.atomic_add(torque, i, tsum)
@@ -213,7 +213,8 @@ class WallArrays:
         self.hist_rs = wp.zeros(0, dtype=float, device=device)
         """Contact radius R* kept from each contact's onset (``Material.curvature_radius_update = "onset"``) [m],
         shape (N * W,) under that rule (:meth:`set_onset_radius`), else empty (the kernel touches it only then)."""
-        self.contact = wp.zeros(n, dtype=wp.int32, device=device)
+        self.contact = wp.zeros(n, dtype=wp.int8, device=device)
+        """1 where particle i touches wall k (entry ``i * W + k``), else 0; int8 (1 B per entry), shape (N * W,)."""
         self.normal_force = wp.zeros(n, dtype=float, device=device)
         self.elastic = wp.zeros(n, dtype=float, device=device)
         self.work = wp.zeros(particle_count, dtype=wp.float64, device=device)
