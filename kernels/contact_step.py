@@ -26,14 +26,16 @@ def make_contact_kernel(
     settings: NarrowphaseSettings | None = None,
     precision: str = "float32",
     deterministic: bool = False,
+    spheres: bool = False,
 ):
     """Fused narrow-phase + contact-law kernel for one exponent class and narrow-phase precision, in Warp's
-    deterministic mode if asked (cached)."""
+    deterministic mode if asked, with the closed-form sphere geometry for all-sphere models if ``spheres``
+    (``make_pair_geometry``; cached)."""
     settings = settings or NarrowphaseSettings()
-    key = (exponents, settings, precision, deterministic)
+    key = (exponents, settings, precision, deterministic, bool(spheres))
     if key in _KERNELS:
         return _KERNELS[key]
-    geometry = make_pair_geometry(exponents, settings, precision)
+    geometry = make_pair_geometry(exponents, settings, precision, spheres)
 
     @wp.kernel(enable_backward=False, **deterministic_options(deterministic))
     def contact_step(

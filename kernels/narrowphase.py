@@ -485,19 +485,28 @@ _KERNELS: dict = {}
 
 
 def make_pair_geometry(
-    exponents: tuple[float, float] | None, settings: NarrowphaseSettings | None = None, precision: str = "float32"
+    exponents: tuple[float, float] | None,
+    settings: NarrowphaseSettings | None = None,
+    precision: str = "float32",
+    spheres: bool = False,
 ):
     """Device function ``pair_geometry(p, ...)`` for one exponent class and precision: the contact geometry of
     pair-list slot ``p`` (bounding-sphere and box filters, both deepest-point solves, normal, overlap, curvature
     radii), updating the slot's warm start and the failure/fallback counters. Shared by the narrow-phase kernel
     (which stores every output) and the fused contact kernel (``contact_step.py``, which uses them at once).
 
+    With ``spheres`` (every particle a sphere: ``a = b = c``, ``m = n = 2``; ``Model.all_spheres``) the geometry
+    is the closed form the deepest-point method converges to for two spheres: ``n = (x_B - x_A)/|x_B - x_A|``,
+    ``p_A = x_A + a_A n``, ``p_B = x_B - a_B n``, ``delta = a_A + a_B - |x_B - x_A|``, radii ``(a_A, a_B)``, no
+    iterations; the warm starts are neither read nor written.
+
     Returns ``(status, normal, overlap, point_a, point_b, radii, info)`` in float32: ``status`` 1 if touching;
     ``overlap`` the overlap if touching, else ``min(delta, 0)``, or 0 for pairs rejected by the filters or by the
     first solve (A's deepest point outside B: B's solve is skipped), whose other outputs are then zero; ``info``
     the packed flags and iterations (see ``INFO_ITER_SHIFT``)."""
     settings = settings or NarrowphaseSettings()
-    key = (exponents, settings, precision)
+    SPHERES = bool(spheres)
+    key = (exponents, settings, precision, SPHERES)
     if key in _GEOMETRY:
         return _GEOMETRY[key]
     T = precision_types(precision)
@@ -534,6 +543,22 @@ def make_pair_geometry(
         zero3 = wp.vec3(0.0)
         if wp.length(d) >= bounding_radius[i] + bounding_radius[j]:
             return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
+        if wp.static(SPHERES):
+            # two spheres: the deepest points lie on the centre line (closed form, in the solve's precision)
+            SD = vec3(xb) - vec3(xa)
+            dist = wp.length(SD)
+            sn = vec3(scalar(0.0), scalar(0.0), scalar(1.0))  # coincident centres: any direction will do
+            if dist > scalar(0.0):
+                sn = SD / dist
+            ra = scalar(semi_axes[i][0])
+            rb = scalar(semi_axes[j][0])
+            sdelta = ra + rb - dist
+            if sdelta <= scalar(0.0):
+                return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
+            spa = vec3(xa) + sn * ra
+            spb = vec3(xb) - sn * rb
+            srr = wp.vec2(float(ra), float(rb))
+            return STATUS_CONTACT, wp.vec3(sn), float(sdelta), wp.vec3(spa), wp.vec3(spb), srr, int(0)
         qa = q[i]
         qb = q[j]
         abcA = semi_axes[i]
@@ -640,16 +665,20 @@ def make_pair_geometry(
 
 
 def make_narrowphase_kernel(
-    exponents: tuple[float, float] | None, settings: NarrowphaseSettings | None = None, precision: str = "float32"
+    exponents: tuple[float, float] | None,
+    settings: NarrowphaseSettings | None = None,
+    precision: str = "float32",
+    spheres: bool = False,
 ):
     """Kernel for one exponent class (``None``: mixed exponents read per particle), solving in ``precision``
     (``"float32"`` or ``"float64"``; the arrays are float32 either way), storing every output of
-    :func:`make_pair_geometry`'s function. Cached per (class, settings, precision)."""
+    :func:`make_pair_geometry`'s function (with ``spheres``, its closed form for all-sphere models). Cached per
+    (class, settings, precision, spheres)."""
     settings = settings or NarrowphaseSettings()
-    key = (exponents, settings, precision)
+    key = (exponents, settings, precision, bool(spheres))
     if key in _KERNELS:
         return _KERNELS[key]
-    geometry = make_pair_geometry(exponents, settings, precision)
+    geometry = make_pair_geometry(exponents, settings, precision, spheres)
 
     @wp.kernel(enable_backward=False)
     def narrowphase(

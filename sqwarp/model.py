@@ -181,6 +181,9 @@ class Model:
     """If true, the integrator keeps orientations fixed and angular velocities zero."""
     exponent_class: tuple[float, float] | None = None
     """Common (m, n) of all particles (kernels specialise on it), or None for mixed exponents."""
+    all_spheres: bool = False
+    """True if every particle is a sphere (``a = b = c``, ``m = n = 2``): the solver then uses the closed-form
+    sphere contact geometry instead of the deepest-point iterations (``Solver(closed_form_spheres=...)``)."""
 
     @staticmethod
     def from_shapes(
@@ -236,6 +239,7 @@ class Model:
             gravity=tuple(float(g) for g in gravity),
             walls=list(walls),
             exponent_class=exponent_class(ex) if n else None,
+            all_spheres=bool(n) and bool(np.all(ex == 2.0)) and bool(np.all(sa == sa[:, :1])),
         )
 
     @property

@@ -144,6 +144,10 @@ class Solver:
             separation ``h_A(n) + h_B(-n) - n . (x_B - x_A)`` at its stationary point and its gradient is the applied
             force's: with ``Material.curvature_radius_update = "onset"`` the contact force is conservative;
             a few more Newton iterations per contact). ``None`` (default): as ``settings.common_normal`` says.
+        closed_form_spheres: where every particle is a sphere (``Model.all_spheres``), compute the contact
+            geometry in closed form (centre line, ``delta = a_A + a_B - |x_B - x_A|``) instead of by the
+            deepest-point iterations, which converge to it (default True; either geometry serves both options
+            of ``contact_geometry``, as the two coincide for spheres).
     """
 
     def __init__(
@@ -162,6 +166,7 @@ class Solver:
         fused: bool = True,
         pair_filter: str = "auto",
         contact_geometry: str | None = None,
+        closed_form_spheres: bool = True,
     ) -> None:
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive finite time step [s], got {dt}")
@@ -198,12 +203,17 @@ class Solver:
         self.check_interval = int(check_interval)
         is_cuda = wp.get_device(self.device).is_cuda
         self.use_graph = is_cuda if use_graph is None else (bool(use_graph) and is_cuda)
-        self._narrow = make_narrowphase_kernel(model.exponent_class, self.settings, precision)
+        self.closed_form_spheres = bool(closed_form_spheres) and model.all_spheres
+        """Whether the closed-form sphere geometry is in use (asked for, and every particle a sphere)."""
+        spheres = self.closed_form_spheres
+        self._narrow = make_narrowphase_kernel(model.exponent_class, self.settings, precision, spheres)
         self.deterministic = bool(deterministic)
         # the kernels with floating-point atomics into shared sums (contact forces, energies) come in a
         # deterministic variant of their own, so this solver's choice does not affect any other
         self._contact_kernel = (
-            make_contact_kernel(model.exponent_class, self.settings, precision, self.deterministic) if fused else None
+            make_contact_kernel(model.exponent_class, self.settings, precision, self.deterministic, spheres)
+            if fused
+            else None
         )
         self._wall_kernel = make_wall_kernel(model.exponent_class)
         self._bad = wp.zeros(1, dtype=wp.int32, device=self.device)

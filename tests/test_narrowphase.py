@@ -100,10 +100,11 @@ def _run(
     exps=None,
     precision="float32",
     settings=None,
+    spheres=False,
 ):
     model, st, pairs = setup_pairs(shape_a, shape_b, xa, qa, xb, qb, device)
     c = contacts or ContactData(len(xa), device)
-    kernel = make_narrowphase_kernel(model.exponent_class if exps is None else exps, settings, precision)
+    kernel = make_narrowphase_kernel(model.exponent_class if exps is None else exps, settings, precision, spheres)
     launch_narrowphase(kernel, model, st, pairs, c)
     return c
 
@@ -353,12 +354,15 @@ def test_common_normal_sphere_limit(device):
     assert np.abs(c.normal.numpy() - d32 / dist[:, None]).max() < 1e-6
 
 
+@pytest.mark.parametrize("spheres", [False, True], ids=["iterative", "closed_form"])
 @pytest.mark.parametrize("precision", PRECISIONS)
-def test_sphere_limit_exact(device, precision):
-    """Sphere pairs (A = 1, B = 2, different radii): overlap r_a + r_b - |d|, normal d/|d| and point r_a d/|d|
-    exactly (the solve is exact for spheres, the centre-line start is already the solution), evaluated in float64
-    on the stored float32 inputs. float32: to 1e-6 relative to the radius (round-off of values of order 1 is
-    6e-8 per operation); float64: to 1e-7, the rounding of the outputs to float32 (half an ulp at 1 is 6e-8)."""
+def test_sphere_limit_exact(device, precision, spheres):
+    """Sphere pairs (A = 1, B = 2, different radii): overlap r_a + r_b - |d|, normal d/|d| and points r_a d/|d|,
+    d - r_b d/|d| exactly, evaluated in float64 on the stored float32 inputs, both by the deepest-point solve (exact
+    for spheres: the centre-line start is already the solution) and by the closed-form sphere geometry that
+    all-sphere models use (``spheres``, which must also report radii (r_a, r_b) and no iterations). float32: to
+    1e-6 relative to the radius (round-off of values of order 1 is 6e-8 per operation); float64: to 1e-7, the
+    rounding of the outputs to float32 (half an ulp at 1 is 6e-8)."""
     tol = {"float32": 1e-6, "float64": 1e-7}[precision]
     rng = np.random.default_rng(7)
     K = 500
@@ -379,6 +383,7 @@ def test_sphere_limit_exact(device, precision):
         device,
         exps=(2.0, 2.0),
         precision=precision,
+        spheres=spheres,
     )
     d32 = xb.astype(np.float32).astype(np.float64)  # B's centre as stored (A's is 0)
     dist32 = np.linalg.norm(d32, axis=1)
@@ -388,7 +393,12 @@ def test_sphere_limit_exact(device, precision):
     assert np.abs(c.normal.numpy() - u32).max() < tol
     pa = c.point_a.numpy()
     assert np.abs(pa - u32 * ra).max() < tol * ra
+    assert np.abs(c.point_b.numpy() - (d32 - u32 * rb32)).max() < tol * ra
+    assert np.all(c.status.numpy() == 1)
     assert np.all((c.flags_numpy() & FLAG_FALLBACK) == 0)
+    if spheres:
+        np.testing.assert_allclose(c.radii.numpy(), np.tile([ra, rb32], (K, 1)), rtol=0, atol=0)
+        assert np.all(c.iterations_numpy() == 0)
 
 
 @pytest.mark.parametrize("precision", PRECISIONS)

@@ -101,6 +101,38 @@ def test_nan_state_stops_and_restores(device):
     assert np.isnan(st.v.numpy()[3]).all()  # restored to the (already bad) block start, nothing hidden
 
 
+def test_closed_form_spheres_selected_and_equal(device):
+    """All-sphere models use the closed-form sphere geometry (``Model.all_spheres``; any other shape, an
+    ellipsoid or a sphere-sized blocky body, keeps the deepest-point iterations), and it gives the same collision
+    as the iterations. Reference: the iterative solve, exact for spheres to float32 round-off
+    (``test_narrowphase.py::test_sphere_limit_exact``); an oblique collision of two unequal, spinning spheres
+    (normal and tangential forces, about 200 contact steps of a non-chaotic two-body problem) must end with the
+    same velocities and spins to 1e-5 of the impact speed (a relative force difference of ~1e-7 per step, summed
+    over the contact)."""
+    big, small = Superquadric(0.01, 0.01, 0.01, 2, 2), Superquadric(0.006, 0.006, 0.006, 2, 2)
+    mat = Material(density=2500.0, youngs_modulus=5.0e6, poisson_ratio=0.3, restitution=0.5, friction=0.4)
+    assert Model.from_shapes([big, small], material=mat, device=device).all_spheres
+    assert not Model.from_shapes([big, Superquadric.from_aspect(2.0, 2.0, 0.01)], device=device).all_spheres
+    assert not Model.from_shapes([Superquadric.from_aspect(1.0, 5.0, 0.01)] * 2, device=device).all_spheres
+    out = {}
+    for closed in (True, False):
+        model = Model.from_shapes([big, small], material=mat, device=device, gravity=(0.0, 0.0, 0.0))
+        st = State(2, device)
+        x = np.array([[0.0, 0.0, 0.0], [0.017, 0.005, 0.0]])  # 1 mm gap along x, offset 5 mm: oblique
+        q = np.tile([0.0, 0.0, 0.0, 1.0], (2, 1))
+        v = np.array([[0.3, 0.0, 0.0], [-0.3, 0.0, 0.0]])
+        w = np.array([[0.0, 0.0, 20.0], [0.0, 5.0, 0.0]])
+        st.set_from_numpy(x, q, v=v, w=w)
+        solver = Solver(model, 1.0e-5, check_interval=100, closed_form_spheres=closed)
+        assert solver.closed_form_spheres == closed
+        solver.simulate(st, 1000)  # contact from about 1.7 to 4 ms (Hertz duration ~2 ms), apart at 10 ms
+        assert int((solver.contacts.status.numpy() == 1).sum()) == 0  # apart again
+        out[closed] = (st.v.numpy().astype(np.float64), st.w.numpy().astype(np.float64) * 0.01)
+    assert np.abs(out[True][0] - np.array([[0.3, 0, 0], [-0.3, 0, 0]])).max() > 0.05  # they did collide
+    for a, b in zip(out[True], out[False]):
+        assert np.abs(a - b).max() < 1e-5 * 0.6
+
+
 def test_bad_time_step_rejected():
     """The solver refuses a non-positive or non-finite time step with a clear message."""
     model, _ = _pack("cpu")
