@@ -75,6 +75,8 @@ case "$1" in
     B --n 1000000 --shapes A1-B5 A3-B2 --steps 200 --settle-steps 15000 --snapshot host
     B --n 1000000 --shapes A1-B2 --steps 200 --settle-steps 6000 --snapshot host
     B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 --profile 200
+    # the closed-form sphere geometry's gain: the same bed through the deepest-point iterations
+    B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 --iterative-spheres
     B --n 10000 --shapes A1-B5 A3-B2 --steps 500 --settle-steps 15000 --profile 200
     B --n 100000 --shapes A1-B2 --steps 500 --settle-steps 6000 --profile 100
     B --n 100000 --shapes A1-B5 A3-B2 --steps 500 --settle-steps 15000 --profile 100

@@ -50,9 +50,11 @@ def build_case(
     pair_filter: str = "auto",
     skin_factor: float = 0.2,
     conservative: bool = False,
+    iterative_spheres: bool = False,
 ):
     """A model, state and solver for ``n`` particles on a lattice in a box (floor + 4 side walls); with
-    ``conservative`` the common-normal contact geometry and the contact radius kept from each contact's onset."""
+    ``conservative`` the common-normal contact geometry and the contact radius kept from each contact's onset;
+    with ``iterative_spheres`` spheres (A1-B2) go through the deepest-point iterations, not the closed form."""
     from sqwarp.model import Material, Model
     from sqwarp.scene.packing import box_walls, lattice_pack
     from sqwarp.shapes import Superquadric
@@ -100,6 +102,7 @@ def build_case(
         pair_filter=pair_filter,
         skin=skin_factor * shape.bounding_radius,
         contact_geometry="common_normal" if conservative else "deepest_point",
+        closed_form_spheres=not iterative_spheres,
     )
     return model, state, solver
 
@@ -118,6 +121,7 @@ def run_case(
     pair_filter: str = "auto",
     skin_factor: float = 0.2,
     conservative: bool = False,
+    iterative_spheres: bool = False,
 ) -> dict:
     A, B = parse_shape(tag)
     dev = wp.get_device(device)
@@ -136,6 +140,7 @@ def run_case(
         pair_filter=pair_filter,
         skin_factor=skin_factor,
         conservative=conservative,
+        iterative_spheres=iterative_spheres,
     )
     t0 = time.perf_counter()
     solver.simulate(state, settle_steps)  # settling (includes compilation and the first graph capture)
@@ -198,6 +203,7 @@ def run_case(
         "deterministic": deterministic,
         "pair_filter": solver.pair_filter,
         "contact_geometry": solver.geometry_mode,
+        "closed_form_spheres": solver.closed_form_spheres,
         "curvature_radius_update": model.material.curvature_radius_update,
         "common_normal_unconverged_rate": float(st1[2] - st0[2]) / solves,
         "skin_factor": skin_factor,
@@ -295,6 +301,11 @@ def main() -> None:
         help="common-normal contact geometry with the contact radius kept from the onset (its cost)",
     )
     ap.add_argument(
+        "--iterative-spheres",
+        action="store_true",
+        help="spheres through the deepest-point iterations instead of the closed form (its gain)",
+    )
+    ap.add_argument(
         "--profile", type=int, default=0, metavar="STEPS", help="also time each kernel over STEPS uncaptured steps"
     )
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
@@ -334,6 +345,7 @@ def main() -> None:
                 args.pair_filter,
                 args.skin_factor,
                 args.conservative,
+                args.iterative_spheres,
             )
             if base is not None:
                 r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
@@ -343,7 +355,7 @@ def main() -> None:
             suffix += "" if args.pair_filter == "auto" else f"_{args.pair_filter}"
             suffix += "" if args.skin_factor == 0.2 else f"_skin{args.skin_factor:g}"
             suffix += ("_twokernel" if args.two_kernel else "") + ("_deterministic" if args.deterministic else "")
-            suffix += "_conservative" if args.conservative else ""
+            suffix += ("_conservative" if args.conservative else "") + ("_iterative" if args.iterative_spheres else "")
             name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}{suffix}.json"
             with open(os.path.join(args.out, name), "w") as fh:
                 json.dump(r, fh, indent=2)
