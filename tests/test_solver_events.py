@@ -118,14 +118,14 @@ def test_closed_form_spheres_selected_and_equal(device):
     for closed in (True, False):
         model = Model.from_shapes([big, small], material=mat, device=device, gravity=(0.0, 0.0, 0.0))
         st = State(2, device)
-        x = np.array([[0.0, 0.0, 0.0], [0.017, 0.005, 0.0]])  # 1 mm gap along x, offset 5 mm: oblique
+        x = np.array([[0.0, 0.0, 0.0], [0.017, 0.005, 0.0]])  # 1.7 mm gap, centres offset 5 mm: oblique
         q = np.tile([0.0, 0.0, 0.0, 1.0], (2, 1))
         v = np.array([[0.3, 0.0, 0.0], [-0.3, 0.0, 0.0]])
         w = np.array([[0.0, 0.0, 20.0], [0.0, 5.0, 0.0]])
         st.set_from_numpy(x, q, v=v, w=w)
         solver = Solver(model, 1.0e-5, check_interval=100, closed_form_spheres=closed)
         assert solver.closed_form_spheres == closed
-        solver.simulate(st, 1000)  # contact from about 1.7 to 4 ms (Hertz duration ~2 ms), apart at 10 ms
+        solver.simulate(st, 1000)  # contact from about 3 to 5 ms (Hertz duration ~2 ms), apart at 10 ms
         assert int((solver.contacts.status.numpy() == 1).sum()) == 0  # apart again
         out[closed] = (st.v.numpy().astype(np.float64), st.w.numpy().astype(np.float64) * 0.01)
     assert np.abs(out[True][0] - np.array([[0.3, 0, 0], [-0.3, 0, 0]])).max() > 0.05  # they did collide
