@@ -107,8 +107,8 @@ def test_closed_form_spheres_selected_and_equal(device):
     as the iterations. Reference: the iterative solve, exact for spheres to float32 round-off
     (``test_narrowphase.py::test_sphere_limit_exact``); an oblique collision of two unequal, spinning spheres
     (normal and tangential forces, about 200 contact steps of a non-chaotic two-body problem) must end with the
-    same velocities and spins to 1e-5 of the impact speed (a relative force difference of ~1e-7 per step, summed
-    over the contact)."""
+    same velocities and spins (as surface speeds: times the larger radius) to 1e-5 of the impact speed (a
+    relative force difference of ~1e-7 per step, summed over the contact)."""
     big, small = Superquadric(0.01, 0.01, 0.01, 2, 2), Superquadric(0.006, 0.006, 0.006, 2, 2)
     mat = Material(density=2500.0, youngs_modulus=5.0e6, poisson_ratio=0.3, restitution=0.5, friction=0.4)
     assert Model.from_shapes([big, small], material=mat, device=device).all_spheres
