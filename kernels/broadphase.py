@@ -387,7 +387,7 @@ def gather_pair_data_kernel(
         dst[p] = dst.dtype(0)
 
 
-for _dtype in (wp.vec3, wp.vec2, wp.float32, wp.int32):
+for _dtype in (wp.vec3, wp.vec2, wp.float32, wp.int32, wp.int8):
     wp.overload(gather_pair_data_kernel, {"src": wp.array(dtype=_dtype), "dst": wp.array(dtype=_dtype)})
 
 
@@ -716,7 +716,7 @@ def gather_pair_data(pairs: Any, old: wp.array, new: wp.array) -> None:
 
     Args:
         pairs: The ``sqwarp.contacts.PairList``, right after a build.
-        old: Data indexed by the previous list (vec3, float32 or int32), any length.
+        old: Data indexed by the previous list (vec3, vec2, float32, int32 or int8), any length.
         new: Output, same dtype, shape (capacity,); must not alias ``old`` (double-buffer, or gather into
             a scratch array and ``wp.copy`` back).
     """

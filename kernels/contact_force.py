@@ -308,7 +308,7 @@ def make_pair_forces_kernel(deterministic: bool = False):
         pair_i: wp.array(dtype=wp.int32),
         pair_j: wp.array(dtype=wp.int32),
         pair_count: wp.array(dtype=wp.int32),
-        status: wp.array(dtype=wp.int32),
+        status: wp.array(dtype=wp.int8),
         normal: wp.array(dtype=wp.vec3),
         overlap: wp.array(dtype=float),
         point_a: wp.array(dtype=wp.vec3),
@@ -337,7 +337,7 @@ def make_pair_forces_kernel(deterministic: bool = False):
         c = 0.5 * (point_a[p] + point_b[p])
         slot_contact_law(
             p,
-            status[p],
+            int(status[p]),
             normal[p],
             overlap[p],
             c,

@@ -53,14 +53,14 @@ def make_contact_kernel(
         mass: wp.array(dtype=float),
         law: ContactLaw,
         dt: float,
-        warm_a: wp.array(dtype=wp.vec3),
-        warm_b: wp.array(dtype=wp.vec3),
-        warm_flag: wp.array(dtype=wp.int32),
+        warm_a: wp.array(dtype=wp.vec2),
+        warm_b: wp.array(dtype=wp.vec2),
+        warm_flag: wp.array(dtype=wp.int8),
         hist_xi: wp.array(dtype=wp.vec3),
         hist_es: wp.array(dtype=float),
         hist_rs: wp.array(dtype=float),
         # outputs
-        status: wp.array(dtype=wp.int32),
+        status: wp.array(dtype=wp.int8),
         overlap: wp.array(dtype=float),
         normal_force: wp.array(dtype=float),
         elastic: wp.array(dtype=float),
@@ -87,7 +87,7 @@ def make_contact_kernel(
             warm_flag,
             stats,
         )
-        status[p] = st
+        status[p] = wp.int8(st)
         overlap[p] = ov
         slot_contact_law(
             p,

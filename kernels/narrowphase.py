@@ -110,6 +110,50 @@ _RESOLUTION = {"float32": 1.0e-6, "float64": 2.0e-15}
 _POINT_RESOLUTION = {"float32": 1.0e-5, "float64": 1.0e-13}
 
 
+@wp.func
+def oct_encode(v: wp.vec3) -> wp.vec2:
+    """Direction of ``v`` (any length, nonzero) as two float32 coordinates: the octahedral map, ``v / |v|_1``
+    projected onto the plane z = 0, with the lower half folded over the diagonals. Exact to float32 round-off of
+    the direction (about 1e-7 rad); a zero or non-finite ``v`` gives (0, 0), which decodes to +z. Used to store
+    warm starts in 8 bytes (``oct_decode``)."""
+    s = wp.abs(v[0]) + wp.abs(v[1]) + wp.abs(v[2])
+    if not (s > 0.0 and s < 3.0e38):
+        return wp.vec2(0.0, 0.0)
+    px = v[0] / s
+    py = v[1] / s
+    if v[2] < 0.0:
+        sx = 1.0
+        if px < 0.0:
+            sx = -1.0
+        sy = 1.0
+        if py < 0.0:
+            sy = -1.0
+        ox = (1.0 - wp.abs(py)) * sx
+        oy = (1.0 - wp.abs(px)) * sy
+        px = ox
+        py = oy
+    return wp.vec2(px, py)
+
+
+@wp.func
+def oct_decode(e: wp.vec2) -> wp.vec3:
+    """Inverse of ``oct_encode``: a vector in the encoded direction with unit 1-norm (not unit length: its
+    users project it radially, e.g. onto a superquadric's surface by its degree-one gauge)."""
+    x = e[0]
+    y = e[1]
+    z = 1.0 - wp.abs(x) - wp.abs(y)
+    if z < 0.0:
+        sx = 1.0
+        if x < 0.0:
+            sx = -1.0
+        sy = 1.0
+        if y < 0.0:
+            sy = -1.0
+        x = (1.0 - wp.abs(e[1])) * sx
+        y = (1.0 - wp.abs(e[0])) * sy
+    return wp.vec3(x, y, z)
+
+
 @dataclass(frozen=True)
 class _Helpers:
     tangent_basis: object
@@ -530,9 +574,9 @@ def make_pair_geometry(
         exponents_: wp.array(dtype=wp.vec2),
         bounding_radius: wp.array(dtype=float),
         equivalent_radius: wp.array(dtype=float),
-        warm_a: wp.array(dtype=wp.vec3),
-        warm_b: wp.array(dtype=wp.vec3),
-        warm_flag: wp.array(dtype=wp.int32),
+        warm_a: wp.array(dtype=wp.vec2),
+        warm_b: wp.array(dtype=wp.vec2),
+        warm_flag: wp.array(dtype=wp.int8),
         stats: wp.array(dtype=wp.int32),
     ):
         i = pair_i[p]
@@ -586,15 +630,16 @@ def make_pair_geometry(
         # A's body frame -> B's body frame: z = M y + t
         M = wp.transpose(RB) * RA
         t = -(wp.transpose(RB) * D)
-        # warm_flag: bit 0 set if warm_a is a converged solution, bit 1 the same for warm_b
-        wf = warm_flag[p]
-        ya, ca, ita, fa_, fba = deepest(vec3(warm_a[p]), wf & 1, sA, eA, rA, sB, eB, rB, M, t)
-        warm_a[p] = wp.vec3(ya)
+        # warm_flag: bit 0 set if warm_a is a converged solution, bit 1 the same for warm_b; the warm starts are
+        # stored as directions (octahedral, 8 bytes): the solve projects its start radially onto the surface anyway
+        wf = int(warm_flag[p])
+        ya, ca, ita, fa_, fba = deepest(vec3(oct_decode(warm_a[p])), wf & 1, sA, eA, rA, sB, eB, rB, M, t)
+        warm_a[p] = oct_encode(wp.vec3(ya))
         if fa_ >= scalar(1.0):
             # A's deepest point lies outside B: the pair is apart whatever B's solve gives (touching needs
             # N_B(y_A) < 1), so B's solve is skipped (in a dense pack 20-70 % of the filtered pairs are apart, each
             # costing a solve). warm_b keeps its last solution, still a point of B's surface.
-            warm_flag[p] = ca | (wf & 2)
+            warm_flag[p] = wp.int8(ca | (wf & 2))
             if fba > 0:
                 wp.atomic_add(stats, STAT_FALLBACKS, 1)
             inf0 = (FLAG_FALLBACK * fba) | (ita << INFO_ITER_SHIFT)
@@ -602,10 +647,10 @@ def make_pair_geometry(
         # B's body frame -> A's body frame
         M2 = wp.transpose(M)
         t2 = wp.transpose(RA) * D
-        yb, cb, itb, fb_, fbb = deepest(vec3(warm_b[p]), (wf >> 1) & 1, sB, eB, rB, sA, eA, rA, M2, t2)
-        warm_b[p] = wp.vec3(yb)
+        yb, cb, itb, fb_, fbb = deepest(vec3(oct_decode(warm_b[p])), (wf >> 1) & 1, sB, eB, rB, sA, eA, rA, M2, t2)
+        warm_b[p] = oct_encode(wp.vec3(yb))
         conv = ca * cb
-        warm_flag[p] = ca | (cb << 1)
+        warm_flag[p] = wp.int8(ca | (cb << 1))
         NA, gA, HA = spec.gauge_hess(ya, sA, eA)
         NB, gB, HB = spec.gauge_hess(yb, sB, eB)
         na = RA * wp.normalize(gA)
@@ -691,11 +736,11 @@ def make_narrowphase_kernel(
         exponents_: wp.array(dtype=wp.vec2),
         bounding_radius: wp.array(dtype=float),
         equivalent_radius: wp.array(dtype=float),
-        warm_a: wp.array(dtype=wp.vec3),
-        warm_b: wp.array(dtype=wp.vec3),
-        warm_flag: wp.array(dtype=wp.int32),
+        warm_a: wp.array(dtype=wp.vec2),
+        warm_b: wp.array(dtype=wp.vec2),
+        warm_flag: wp.array(dtype=wp.int8),
         # outputs
-        status: wp.array(dtype=wp.int32),
+        status: wp.array(dtype=wp.int8),
         normal: wp.array(dtype=wp.vec3),
         overlap: wp.array(dtype=float),
         point_a: wp.array(dtype=wp.vec3),
@@ -722,7 +767,7 @@ def make_narrowphase_kernel(
             warm_flag,
             stats,
         )
-        status[p] = st
+        status[p] = wp.int8(st)
         overlap[p] = ov
         info[p] = inf
         normal[p] = n

@@ -20,6 +20,7 @@ class ContactData:
     """Arrays of length ``capacity`` (one entry per pair-list slot) on one device. With ``geometry=False`` (the
     solver's fused contact kernel) ``normal``, ``point_a``, ``point_b``, ``radii`` and ``info`` are empty.
 
+    ``status`` (int8): 1 if touching at the last evaluation, else 0.
     Geometry outputs of the narrow phase (valid where ``status == 1``): ``normal`` (vec3, from the pair's first
     particle i to j), ``overlap`` [m], ``point_a``/``point_b`` (the deepest points on i and j, or with the
     common-normal option their support points in +-normal; world frame [m]), ``radii`` (vec2, curvature radii of
@@ -28,8 +29,10 @@ class ContactData:
     solves; read them with :meth:`flags_numpy` and :meth:`iterations_numpy`).
     Contact law output: ``normal_force`` [N] and ``elastic``, the contact's elastic energy [J] (Hertz 2/5 F_e delta
     plus the tangential spring energy; 0 where not touching; ``Solver.pair_elastic_energy``).
-    Persistent: ``warm_a``/``warm_b`` (last deepest points in each body's frame [m]), ``warm_flag`` (bit 0:
-    warm_a is a converged solution, bit 1: warm_b is), ``hist_xi`` (tangential spring displacement, world frame
+    Persistent: ``warm_a``/``warm_b`` (vec2: the direction of the last deepest point in each body's frame,
+    octahedral-encoded, ``kernels/narrowphase.py:oct_encode``; the solve projects it radially onto the surface, so
+    the direction is all it needs, in 8 bytes instead of 12), ``warm_flag`` (int8; bit 0: warm_a is a converged
+    solution, bit 1: warm_b is), ``hist_xi`` (tangential spring displacement, world frame
     [m]), ``hist_es`` (its energy [J]), ``hist_rs`` (the contact radius R* of a contact that keeps its onset value,
     ``Material.curvature_radius_update = "onset"``, 0 for none [m]; allocated only with ``onset_radius``, else
     empty: the kernels touch it only under that rule, and 4 bytes per slot are saved otherwise).
@@ -48,7 +51,7 @@ class ContactData:
     def _alloc(self, cap: int) -> None:
         d = self.device
         g = cap if self.geometry else 0  # the fused contact kernel keeps these in registers
-        self.status = wp.zeros(cap, dtype=wp.int32, device=d)
+        self.status = wp.zeros(cap, dtype=wp.int8, device=d)
         self.normal = wp.zeros(g, dtype=wp.vec3, device=d)
         self.overlap = wp.zeros(cap, dtype=float, device=d)
         self.point_a = wp.zeros(g, dtype=wp.vec3, device=d)
@@ -57,24 +60,24 @@ class ContactData:
         self.info = wp.zeros(g, dtype=wp.int32, device=d)
         self.normal_force = wp.zeros(cap, dtype=float, device=d)
         self.elastic = wp.zeros(cap, dtype=float, device=d)
-        self.warm_a = wp.zeros(cap, dtype=wp.vec3, device=d)
-        self.warm_b = wp.zeros(cap, dtype=wp.vec3, device=d)
-        self.warm_flag = wp.zeros(cap, dtype=wp.int32, device=d)
+        self.warm_a = wp.zeros(cap, dtype=wp.vec2, device=d)
+        self.warm_b = wp.zeros(cap, dtype=wp.vec2, device=d)
+        self.warm_flag = wp.zeros(cap, dtype=wp.int8, device=d)
         self.hist_xi = wp.zeros(cap, dtype=wp.vec3, device=d)
         self.hist_es = wp.zeros(cap, dtype=float, device=d)
         self.hist_rs = wp.zeros(cap if self.onset_radius else 0, dtype=float, device=d)
-        # one 4-byte-per-slot scratch buffer for the remap gather, reused for every persistent array in turn:
-        # vec3 and vec2 arrays go through it one component at a time (strided float32 views of each component),
-        # so the previous build's copies cost 4 bytes per slot instead of 12 (or 44 for a copy of each array)
-        self._scratch = wp.zeros(cap, dtype=wp.float32, device=d)
-        self._scratch_int = wp.array(ptr=self._scratch.ptr, dtype=wp.int32, shape=(cap,), device=d)
+        # the remap gather goes through one 4-byte-per-slot scratch buffer, reused for every persistent array in
+        # turn: vec3 and vec2 arrays one component at a time (strided float32 views of each component). The buffer
+        # is the pair list's own (``PairList.scratch``, free once a build's remap is done), so the previous
+        # build's copies cost no memory of their own (12 B/slot for a buffer per array type, 36 for a copy of each)
+        self._scratch_views: tuple = (None, ())
         self._components = {
             name: self._component_views(getattr(self, name)) for name in PERSISTENT + OUTPUTS + GEOMETRY
         }
 
     def _component_views(self, a: wp.array) -> list[wp.array]:
         """``a`` itself for a scalar array, else a strided float32 view of each vector component (same memory)."""
-        if a.dtype in (wp.float32, wp.int32):
+        if a.dtype in (wp.float32, wp.int32, wp.int8):
             return [a]
         k = {wp.vec3: 3, wp.vec2: 2}[a.dtype]
         size = 4 * k
@@ -114,7 +117,8 @@ class ContactData:
     def carry_over(self, pairs, outputs: bool = False) -> None:
         """Re-index every persistent array (and with ``outputs`` the last evaluation's outputs) to the pair list
         just built (``pairs.remap``: new slot -> previous slot; zero for new pairs, which were beyond the skin, so
-        not touching), one array at a time through the scratch buffer. Launch-only (capturable).
+        not touching), one array at a time through the pair list's scratch buffer (``pairs.scratch``). Launch-only
+        (capturable).
 
         Args:
             pairs: the :class:`sqwarp.contacts.PairList`, right after its ``build``.
@@ -122,9 +126,21 @@ class ContactData:
         """
         from sqwarp.kernels.broadphase import gather_pair_data
 
+        scratch = pairs.scratch
+        if scratch.shape[0] != self.capacity:
+            raise ValueError(f"pair list capacity {scratch.shape[0]} != contact arrays' {self.capacity}")
+        if self._scratch_views[0] != (scratch.ptr, self.capacity):
+            # typed views of the same memory, made once per buffer (a grow replaces it)
+            views = {
+                t: wp.array(ptr=scratch.ptr, dtype=t, shape=(self.capacity,), device=self.device)
+                for t in (wp.float32, wp.int8)
+            }
+            views[wp.int32] = scratch
+            self._scratch_views = ((scratch.ptr, self.capacity), views)
+        views = self._scratch_views[1]
         for name in self._slot_names(outputs):
             for a in self._components[name]:
-                tmp = self._scratch_int if a.dtype == wp.int32 else self._scratch
+                tmp = views[a.dtype]
                 wp.copy(tmp, a)
                 gather_pair_data(pairs, tmp, a)
 

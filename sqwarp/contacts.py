@@ -99,11 +99,20 @@ class PairList:
         self.remap = wp.full(capacity, -1, dtype=wp.int32, device=d)
         """Slot of each pair in the previous build's list, -1 if new, int32, shape (capacity,)."""
         # Previous build, copied (not swapped) at the start of each build: a Python-side swap would be
-        # baked into a captured graph, and consumers' graphs refer to ``pair_i``/``pair_j`` directly.
+        # baked into a captured graph, and consumers' graphs refer to ``pair_i``/``pair_j`` directly. The per-slot
+        # copy is needed only until the build's remap is done: it doubles as ``scratch`` for the caller.
         self._old_pair_j = wp.zeros(capacity, dtype=wp.int32, device=d)
         self._old_row_start = wp.zeros(n, dtype=wp.int32, device=d)
         self._old_counts = wp.zeros(n, dtype=wp.int32, device=d)
         self._old_valid_count = wp.zeros(1, dtype=wp.int32, device=d)
+
+    @property
+    def scratch(self) -> wp.array:
+        """An int32 buffer of shape (capacity,) the caller may overwrite between one :meth:`build` and the next,
+        e.g. to carry per-pair data over through :func:`gather_pair_data` (``ContactData.carry_over`` does): the
+        previous list's rows it holds during a build are not needed once the build's remap is done. Replaced by
+        :meth:`grow`."""
+        return self._old_pair_j
 
     # -- device work (launch only, capturable) -------------------------------------------------------------
 
@@ -270,7 +279,6 @@ class PairList:
             "pair_i": self.pair_i,
             "pair_j": self.pair_j,
             "remap": self.remap,
-            "_old_pair_j": self._old_pair_j,
         }
         keep = {k: getattr(self, k) for k in ("_old_row_start", "_old_counts", "_old_valid_count")}
         self._alloc_pairs(new_capacity)

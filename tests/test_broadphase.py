@@ -252,9 +252,11 @@ def test_remap_and_gather(device):
 @pytest.mark.parametrize("geometry", [False, True])
 def test_contact_data_carry_over(device, geometry):
     """Reference: pair identities, as above. ``ContactData.carry_over`` re-indexes every persistent array (and
-    with ``outputs`` the outputs and geometry) through one 4-byte scratch buffer, vec3 and vec2 arrays one
-    component at a time: each array must equal the float64 numpy gather ``old[remap]`` (zero for new pairs and
-    unused slots) exactly, since it is a copy, and no array may leak into another through the shared scratch."""
+    with ``outputs`` the outputs and geometry) through the pair list's 4-byte scratch buffer (``PairList.scratch``,
+    its copy of the previous rows, so no memory of its own), vec3 and vec2 arrays one component at a time: each
+    array must equal the float64 numpy gather ``old[remap]`` (zero for new pairs and unused slots) exactly, since
+    it is a copy, and no array may leak into another through the shared scratch. The build's own remap must be
+    unaffected by what a previous carry-over left in the scratch (checked by a second build and carry-over)."""
     from sqwarp.contact_data import GEOMETRY, OUTPUTS, PERSISTENT, ContactData
 
     rng = np.random.default_rng(9)
@@ -269,24 +271,36 @@ def test_contact_data_carry_over(device, geometry):
     assert cd.hist_rs.shape[0] == (pl.capacity if geometry else 0)
     assert cd.persistent_names() == (PERSISTENT if geometry else tuple(n for n in PERSISTENT if n != "hist_rs"))
     names = cd.persistent_names() + OUTPUTS + (GEOMETRY if geometry else ())
-    old = {}
-    for k, name in enumerate(names):
-        a = getattr(cd, name)
-        shape = a.numpy().shape
-        # distinct values per array, slot and component (exact in float32 and int32)
-        vals = (k + 1) * 100000 + np.arange(np.prod(shape)).reshape(shape) % 99991
-        old[name] = vals.astype(a.numpy().dtype)
-        a.assign(old[name])
-    xa.assign((x0 + rng.uniform(-0.15, 0.15, x0.shape)).astype(np.float32))
-    pl.build(xa, ra, float(r.max()))
-    remap = pl.remap.numpy()
-    k_new = len(pl.pairs_numpy())
-    live = (np.arange(pl.capacity) < k_new) & (remap >= 0)
-    assert 0 < live.sum() < k_new
-    cd.carry_over(pl, outputs=True)
-    for name in names:
-        exp = np.where(live.reshape((-1,) + (1,) * (old[name].ndim - 1)), old[name][np.maximum(remap, 0)], 0)
-        np.testing.assert_array_equal(getattr(cd, name).numpy(), exp, err_msg=name)
+    assert cd.status.dtype == wp.int8 and cd.warm_flag.dtype == wp.int8 and cd.warm_a.dtype == wp.vec2
+    for rnd in range(2):
+        pairs_before = pl.pairs_numpy()
+        old = {}
+        for k, name in enumerate(names):
+            a = getattr(cd, name)
+            shape = a.numpy().shape
+            # distinct values per array, slot and component (exact in float32 and int32; int8 arrays get distinct
+            # values per array and a pattern over the slots that a wrong gather would break)
+            if a.dtype == wp.int8:
+                vals = (k + 1 + 7 * np.arange(np.prod(shape)).reshape(shape)) % 127 + 1
+            else:
+                vals = (k + 1) * 100000 + np.arange(np.prod(shape)).reshape(shape) % 99991 + rnd * 50000
+            old[name] = vals.astype(a.numpy().dtype)
+            a.assign(old[name])
+        xa.assign((x0 + rng.uniform(-0.15, 0.15, x0.shape)).astype(np.float32))
+        pl.build(xa, ra, float(r.max()))
+        remap = pl.remap.numpy()
+        new_pairs = pl.pairs_numpy()
+        k_new = len(new_pairs)
+        live = (np.arange(pl.capacity) < k_new) & (remap >= 0)
+        assert 0 < live.sum() < k_new
+        # the remap against the previous list's pairs (a dict lookup in numpy)
+        slot_of = {(int(i), int(j)): s for s, (i, j) in enumerate(pairs_before)}
+        exp_remap = np.array([slot_of.get((int(i), int(j)), -1) for i, j in new_pairs])
+        np.testing.assert_array_equal(remap[:k_new], exp_remap)
+        cd.carry_over(pl, outputs=True)
+        for name in names:
+            exp = np.where(live.reshape((-1,) + (1,) * (old[name].ndim - 1)), old[name][np.maximum(remap, 0)], 0)
+            np.testing.assert_array_equal(getattr(cd, name).numpy(), exp, err_msg=name)
 
 
 def test_displacement_check(device):

@@ -33,6 +33,8 @@ from sqwarp.kernels.narrowphase import (
     NarrowphaseSettings,
     launch_narrowphase,
     make_narrowphase_kernel,
+    oct_decode,
+    oct_encode,
 )
 from sqwarp.kernels.superquadric import PRECISIONS
 
@@ -431,3 +433,44 @@ def test_never_nan_on_degenerate_input(device, precision):
     c = _run(s, s, xa, q, xb, q, device, precision=precision)
     for name in ("overlap", "normal", "point_a", "point_b", "radii"):
         assert np.all(np.isfinite(c.__getattribute__(name).numpy())), name
+
+
+@wp.kernel
+def _oct_roundtrip(v: wp.array(dtype=wp.vec3), enc: wp.array(dtype=wp.vec2), out: wp.array(dtype=wp.vec3)):
+    k = wp.tid()
+    e = oct_encode(v[k])
+    enc[k] = e
+    out[k] = oct_decode(e)
+
+
+def test_octahedral_warm_start_encoding(device):
+    """Reference: the float64 unit direction of each input. The warm starts are stored as directions
+    (``oct_encode``, two float32), decoded by ``oct_decode``. The decoded vector must have unit 1-norm and point
+    in the input's direction to float32 round-off: each of encode and decode rounds a few times at unit scale
+    (|components| <= 1, ulp 1.2e-7), about 4 roundings, so each component errs by <= 2.4e-7, the error vector by
+    <= 4.2e-7, and, the 2-norm of a unit-1-norm vector being >= 1/sqrt(3), the angle by <= 7.2e-7 rad (bound
+    1e-6). Cases: random directions, the axes and octant edges (both signs; the fold at z < 0), directions just
+    below the equator, a scale of 1e-30 and 1e30, and the zero vector, which must encode to (0, 0) and decode to +z.
+    Encoded values must lie in [-1, 1]^2."""
+    rng = np.random.default_rng(5)
+    r = rng.normal(size=(2000, 3))
+    axes = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, 0, 1], [0, 1, 1], [1, 1, 1]], float)
+    signs = np.array([[sx, sy, sz] for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)], float)
+    edges = (axes[:, None, :] * signs[None, :, :]).reshape(-1, 3)
+    equator = np.column_stack([rng.normal(size=(200, 2)), -1e-6 * np.ones(200)])
+    scaled = np.concatenate([r[:50] * 1e-30, r[50:100] * 1e30])
+    v = np.concatenate([r, edges, equator, scaled, np.zeros((1, 3))])
+    va = wp.array(v.astype(np.float32), dtype=wp.vec3, device=device)
+    enc = wp.zeros(len(v), dtype=wp.vec2, device=device)
+    out = wp.zeros(len(v), dtype=wp.vec3, device=device)
+    wp.launch(_oct_roundtrip, dim=len(v), inputs=[va], outputs=[enc, out], device=device)
+    e, d = enc.numpy().astype(np.float64), out.numpy().astype(np.float64)
+    assert np.all(np.abs(e) <= 1.0)
+    np.testing.assert_array_equal(e[-1], [0.0, 0.0])
+    np.testing.assert_array_equal(d[-1], [0.0, 0.0, 1.0])
+    v32 = v[:-1].astype(np.float32).astype(np.float64)
+    d = d[:-1]
+    np.testing.assert_allclose(np.abs(d).sum(axis=1), 1.0, atol=4e-7)
+    u = v32 / np.linalg.norm(v32, axis=1, keepdims=True)
+    ang = np.arctan2(np.linalg.norm(np.cross(u, d), axis=1), np.einsum("ij,ij->i", u, d))
+    assert ang.max() < 1e-6, ang.max()
