@@ -5,6 +5,7 @@
 #   core   : when device time is short: the tests of this session's changes and the CPU/CUDA agreement, then "all"
 #   all    : the throughput study in one call (1e4, 23,000 fused and two-kernel, 1e5, 1e6 with the host snapshot),
 #            with kernel profiles of the small cases
+#   cull   : the separating-axis cull on and off on the same settled 1e6 A3-B2 and A1-B5 beds (profiled), 1e6 A1-B2
 #   extra  : N = 1e7, the float64 narrow phase at 1e5, the conservative option at 1e5, short-column cases timed
 #   bench  : throughput at N = 1e4, 1e5 (+ the example_dem baseline); bench1m: N = 1e6
 #   bench1m_host: N = 1e6 with the rollback snapshot in pinned host memory (device memory per particle)
@@ -95,6 +96,21 @@ case "$1" in
     B --n 100000 --shapes A1-B2 --steps 500 --settle-steps 6000 --profile 100
     B --n 100000 --shapes A1-B5 A3-B2 --steps 500 --settle-steps 15000 --profile 100
     B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 --two-kernel
+    ;;
+  cull)
+    # session 7: the separating-axis cull's gain on the settled 1e6 beds (each timed with the cull, then without it
+    # on the same bed, --compare-cull), with a kernel profile of each setting, then 1e6 A1-B2 (closed-form spheres);
+    # within BUDGET seconds
+    end=$(( $(date +%s) + ${BUDGET:-540} ))
+    L="$OUT/bench_cull.log"
+    : > "$L"
+    for args in "--n 1000000 --shapes A3-B2 A1-B5 --steps 200 --settle-steps 15000 --compare-cull --profile 50" \
+                "--n 1000000 --shapes A1-B2 --steps 200 --settle-steps 6000"; do
+      left=$(( end - $(date +%s) ))
+      [ $left -le 10 ] && { echo "out of time before: $args" | tee -a "$L"; break; }
+      timeout $left python3 bench/throughput.py --device cuda:0 --out "$OUT" --snapshot host $args 2>&1 \
+        | grep -v "^Module \|took" | tee -a "$L"
+    done
     ;;
   extra)
     # what the throughput study leaves: N = 1e7 (it runs; memory), the float64 narrow phase at 1e5, and whole

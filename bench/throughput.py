@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 import warp as wp
+from sqwarp.kernels.narrowphase import FLAG_CULLED
 
 LAYERS = 12
 
@@ -51,10 +52,14 @@ def build_case(
     skin_factor: float = 0.2,
     conservative: bool = False,
     iterative_spheres: bool = False,
+    cull: bool = True,
 ):
     """A model, state and solver for ``n`` particles on a lattice in a box (floor + 4 side walls); with
     ``conservative`` the common-normal contact geometry and the contact radius kept from each contact's onset;
-    with ``iterative_spheres`` spheres (A1-B2) go through the deepest-point iterations, not the closed form."""
+    with ``iterative_spheres`` spheres (A1-B2) go through the deepest-point iterations, not the closed form;
+    ``cull`` is the narrow phase's separating-axis cull (``NarrowphaseSettings.separating_axis_cull``)."""
+    from sqwarp.kernels.narrowphase import NarrowphaseSettings
+
     from sqwarp.model import Material, Model
     from sqwarp.scene.packing import box_walls, lattice_pack
     from sqwarp.shapes import Superquadric
@@ -103,6 +108,7 @@ def build_case(
         skin=skin_factor * shape.bounding_radius,
         contact_geometry="common_normal" if conservative else "deepest_point",
         closed_form_spheres=not iterative_spheres,
+        settings=NarrowphaseSettings(separating_axis_cull=cull),
     )
     return model, state, solver
 
@@ -122,7 +128,11 @@ def run_case(
     skin_factor: float = 0.2,
     conservative: bool = False,
     iterative_spheres: bool = False,
-) -> dict:
+    cull: bool = True,
+    compare_cull: bool = False,
+) -> list[dict]:
+    """Build, settle and time one case; returns its result, and with ``compare_cull`` also the result of the
+    other cull setting timed next on the same settled bed (``same_bed_as``)."""
     A, B = parse_shape(tag)
     dev = wp.get_device(device)
     gc.collect()
@@ -141,11 +151,33 @@ def run_case(
         skin_factor=skin_factor,
         conservative=conservative,
         iterative_spheres=iterative_spheres,
+        cull=cull,
     )
     t0 = time.perf_counter()
     solver.simulate(state, settle_steps)  # settling (includes compilation and the first graph capture)
     wp.synchronize_device(device)
     t_settle = time.perf_counter() - t0
+    r = time_steps(tag, model, state, solver, steps, mem0, profile_steps)
+    r.update(settle_steps=settle_steps, settle_wall_time_s=t_settle, snapshot=snapshot, skin_factor=skin_factor)
+    out = [r]
+    if compare_cull:
+        from dataclasses import replace
+
+        solver.set_narrowphase_settings(replace(solver.settings, separating_axis_cull=not cull))
+        r2 = time_steps(tag, model, state, solver, steps, None, profile_steps)
+        r2.update(settle_steps=settle_steps, snapshot=snapshot, skin_factor=skin_factor, same_bed_as=dict(r))
+        r2["same_bed_as"].pop("profile", None)
+        r2["device_memory_bytes_per_particle"] = r["device_memory_bytes_per_particle"]
+        out.append(r2)
+    return out
+
+
+def time_steps(tag: str, model, state, solver, steps: int, mem0: int | None, profile_steps: int) -> dict:
+    """Time ``steps`` steps of a built (and settled) case after a warm-up block; the result fields that describe
+    the timed steps (``mem0``: the mempool's use before the case was built, or None)."""
+    n = model.particle_count
+    device = solver.device
+    dev = wp.get_device(device)
     solver.simulate(state, solver.check_interval)  # warm-up block
     wp.synchronize_device(device)
     st0 = solver.contacts.stats.numpy().copy()
@@ -160,7 +192,8 @@ def run_case(
     contact = status[:count] == 1
     # iterations per pair from the full narrow-phase output (the fused kernel does not store them); evaluated
     # after the timing and without changing the run
-    iters = solver.contact_geometry(state).iterations_numpy()[:count]
+    geo = solver.contact_geometry(state)
+    iters, flags = geo.iterations_numpy()[:count], geo.flags_numpy()[:count]
     st1 = solver.contacts.stats.numpy()
     solves = max(1, int(contact.sum()) * steps)
     # device memory held by this case: the mempool's current use after the timed steps minus its use before the
@@ -174,7 +207,7 @@ def run_case(
     prof = profile(solver, state, profile_steps) if profile_steps and dev.is_cuda else None
     return {
         "case": tag,
-        "device": device,
+        "device": str(device),
         "device_name": dev.name,
         "warp_version": wp.__version__,
         "precision": "float32",
@@ -184,8 +217,6 @@ def run_case(
         "wall_time_s": wall,
         "steps_per_s": steps / wall,
         "particle_steps_per_s": n * steps / wall,
-        "settle_steps": settle_steps,
-        "settle_wall_time_s": t_settle,
         "contacts_per_particle": 2.0 * float(contact.sum()) / n,
         "candidate_pairs_per_particle": count / n,
         "mean_newton_iterations_per_contact": float(iters[contact].mean()) if contact.any() else 0.0,
@@ -198,15 +229,16 @@ def run_case(
         "device_memory_bytes_per_particle": (mem / n) if mem else None,
         "array_bytes_per_particle_by_part": {k: v / n for k, v in parts.items()} if parts else None,
         "graph_capture": bool(solver.use_graph),
-        "snapshot": snapshot,
-        "contact_path": "fused" if fused else "two-kernel",
-        "deterministic": deterministic,
+        "contact_path": "fused" if solver.fused else "two-kernel",
+        "deterministic": solver.deterministic,
         "pair_filter": solver.pair_filter,
         "contact_geometry": solver.geometry_mode,
         "closed_form_spheres": solver.closed_form_spheres,
         "curvature_radius_update": model.material.curvature_radius_update,
         "common_normal_unconverged_rate": float(st1[2] - st0[2]) / solves,
-        "skin_factor": skin_factor,
+        "separating_axis_cull": solver.settings.separating_axis_cull,
+        # share of the stored pairs the cull proved apart without a solve, in one evaluation after the timing
+        "culled_fraction_of_pairs": float(np.mean((flags & FLAG_CULLED) != 0)) if count else 0.0,
         "pair_list_capacity_per_particle": solver.pairs.capacity / n,
         "profile": prof,
         "host": platform.node(),
@@ -305,6 +337,12 @@ def main() -> None:
         action="store_true",
         help="spheres through the deepest-point iterations instead of the closed form (its gain)",
     )
+    ap.add_argument("--no-cull", action="store_true", help="without the narrow phase's separating-axis cull (its gain)")
+    ap.add_argument(
+        "--compare-cull",
+        action="store_true",
+        help="also time the other cull setting on the same settled bed, right after (a second JSON, *_samebed)",
+    )
     ap.add_argument(
         "--profile", type=int, default=0, metavar="STEPS", help="also time each kernel over STEPS uncaptured steps"
     )
@@ -331,7 +369,7 @@ def main() -> None:
             json.dump(base, fh, indent=2)
     for n in args.n:
         for tag in args.shapes:
-            r = run_case(
+            results = run_case(
                 tag,
                 n,
                 args.device,
@@ -346,31 +384,37 @@ def main() -> None:
                 args.skin_factor,
                 args.conservative,
                 args.iterative_spheres,
+                cull=not args.no_cull,
+                compare_cull=args.compare_cull,
             )
-            if base is not None:
-                r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
-                r["ratio_to_example_dem"] = r["particle_steps_per_s"] / base["particle_steps_per_s"]
-            rows.append(r)
             suffix = ("_hostsnap" if args.snapshot == "host" else "") + ("_np64" if args.precision == "float64" else "")
             suffix += "" if args.pair_filter == "auto" else f"_{args.pair_filter}"
             suffix += "" if args.skin_factor == 0.2 else f"_skin{args.skin_factor:g}"
             suffix += ("_twokernel" if args.two_kernel else "") + ("_deterministic" if args.deterministic else "")
             suffix += ("_conservative" if args.conservative else "") + ("_iterative" if args.iterative_spheres else "")
-            name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}{suffix}.json"
-            with open(os.path.join(args.out, name), "w") as fh:
-                json.dump(r, fh, indent=2)
-            print(
-                f"{r['device_name']:>24s} {tag:>8s} N={n:>8d}  {r['particle_steps_per_s']:.3e} particle-steps/s  "
-                f"{r['steps_per_s']:.1f} steps/s  Z={r['contacts_per_particle']:.2f}  "
-                f"iters={r['mean_newton_iterations_per_contact']:.2f}  fail={r['failure_rate']:.1e}",
-                flush=True,
-            )
-            if r["profile"]:
-                pr = r["profile"]
-                print(f"    profile over {pr['steps']} uncaptured steps: {pr['gpu_us_per_step']:.1f} us GPU/step")
-                for name, a in list(pr["activities"].items())[:12]:
-                    per, frac = a["launches_per_step"], a["fraction"]
-                    print(f"    {a['us_per_step']:8.2f} us {per:6.2f}/step {frac:6.1%}  {name}")
+            for k, r in enumerate(results):
+                if base is not None:
+                    r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
+                    r["ratio_to_example_dem"] = r["particle_steps_per_s"] / base["particle_steps_per_s"]
+                rows.append(r)
+                tail = suffix + ("" if r["separating_axis_cull"] else "_nocull") + ("_samebed" if k else "")
+                name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}{tail}.json"
+                with open(os.path.join(args.out, name), "w") as fh:
+                    json.dump(r, fh, indent=2)
+                print(
+                    f"{r['device_name']:>24s} {tag:>8s} N={n:>8d}  {r['particle_steps_per_s']:.3e} particle-steps/s  "
+                    f"{r['steps_per_s']:.1f} steps/s  Z={r['contacts_per_particle']:.2f}  "
+                    f"iters={r['mean_newton_iterations_per_contact']:.2f}  fail={r['failure_rate']:.1e}  "
+                    f"cull={'on' if r['separating_axis_cull'] else 'off'} ({r['culled_fraction_of_pairs']:.0%} culled)"
+                    + ("  same bed" if k else ""),
+                    flush=True,
+                )
+                if r["profile"]:
+                    pr = r["profile"]
+                    print(f"    profile over {pr['steps']} uncaptured steps: {pr['gpu_us_per_step']:.1f} us GPU/step")
+                    for name, a in list(pr["activities"].items())[:12]:
+                        per, frac = a["launches_per_step"], a["fraction"]
+                        print(f"    {a['us_per_step']:8.2f} us {per:6.2f}/step {frac:6.1%}  {name}")
 
 
 if __name__ == "__main__":

@@ -64,8 +64,17 @@ STATUS_CONTACT = 1
 FLAG_FALLBACK = 1
 FLAG_FAILED = 2
 FLAG_CN_UNCONVERGED = 4
-# ``info`` packs the flags (bits 0-2) and the Newton iterations of both solves (bits 3 and up) into one int32
-INFO_ITER_SHIFT = 3
+FLAG_CULLED = 8  # no solve: the separating-axis cull proved the pair apart (NarrowphaseSettings.separating_axis_cull)
+# ``info`` packs the flags (bits 0-3) and the Newton iterations of both solves (bits 4 and up) into one int32
+INFO_ITER_SHIFT = 4
+# ``warm_flag`` (int8, persistent per slot): bit 0 warm_a is a converged solution, bit 1 warm_b is, bit 2 the pair
+# was apart at its last evaluation (the separating-axis cull is tried only then)
+WARM_A = 1
+WARM_B = 2
+WARM_APART = 4
+# the cull's margin, relative to rA + rB (equivalent radii): far above the float32 round-off of the separation
+# (about 20 operations on lengths of order rA + rB, 1e-6 of it at most), far below any gap that matters
+CULL_MARGIN = 1.0e-5
 
 # Counters in the ``stats`` array (int32): failures after fallback, fallbacks run, and common-normal refinements
 # that stopped short of their tolerance (their pair keeps the last iterate).
@@ -92,6 +101,11 @@ class NarrowphaseSettings:
     common_normal: bool = False
     """Refine each touching pair's geometry from the deepest points to the common normal (see the module
     docstring): an energy-conserving contact geometry, at the cost of a few more Newton iterations per contact."""
+    separating_axis_cull: bool = True
+    """Skip the solves of a pair that was apart at its last evaluation while a separating axis still proves it
+    apart: A's outward normal at its stored deepest point (``WARM_APART`` in ``warm_flag``). A rigorous test (the
+    separating-axis theorem, with a round-off margin), so it never drops a contact; the pair's warm start is kept
+    until the test fails. In a settled pack most pair-list slots hold pairs that are apart."""
     common_normal_iter: int = 8
     """Newton iterations of the common-normal refinement."""
     common_normal_tol: float = 1.0e-3
@@ -558,6 +572,7 @@ def make_pair_geometry(
     general = shape_funcs(None, precision)
     deepest = _make_deepest(spec, general, settings)
     COMMON = bool(settings.common_normal)
+    CULL = bool(settings.separating_axis_cull)
     common_normal = _make_common_normal(spec, settings) if COMMON else None
     _finite3 = _helpers(T).finite3
     scalar, vec2, vec3, quat = T.scalar, T.vec2, T.vec3, T.quat
@@ -630,16 +645,34 @@ def make_pair_geometry(
         # A's body frame -> B's body frame: z = M y + t
         M = wp.transpose(RB) * RA
         t = -(wp.transpose(RB) * D)
-        # warm_flag: bit 0 set if warm_a is a converged solution, bit 1 the same for warm_b; the warm starts are
-        # stored as directions (octahedral, 8 bytes): the solve projects its start radially onto the surface anyway
+        # warm_flag: WARM_A, WARM_B (converged warm starts), WARM_APART (apart at the last evaluation); the warm
+        # starts are stored as directions (octahedral, 8 bytes): the solve projects its start radially onto the
+        # surface anyway
         wf = int(warm_flag[p])
+        if wp.static(CULL):
+            if (wf & (WARM_A | WARM_APART)) == (WARM_A | WARM_APART):
+                # separating axis n = A's outward normal at its stored deepest point (the direction in which A
+                # came closest to B at the last solve). By the separating-axis theorem the convex bodies are
+                # apart if o(n) = h_A(n) + h_B(-n) - n . (x_B - x_A) < 0 (h: support functions, exact for any
+                # unit n). grad N_A is degree-0 homogeneous, so it is the same at the stored direction as at the
+                # surface point in it, and by Euler's relation (y . grad N_A = N_A = 1 there) h_A(n) =
+                # 1 / |grad N_A|. The direction is scaled to A's size first so that powers of it stay in range.
+                yw = vec3(oct_decode(warm_a[p])) * rA
+                Nw, gw = spec.gauge_grad(yw, sA, eA)
+                glen = wp.length(gw)
+                nA = gw / glen
+                nB = -(M * nA)  # -n in B's body frame
+                sep = scalar(1.0) / glen + wp.dot(nB, spec.support(nB, sB, eB)) - wp.dot(RA * nA, D)
+                if sep < -wp.static(scalar(CULL_MARGIN)) * (rA + rB):
+                    # still apart: no solve; the warm start and its flags are kept for the next step
+                    return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), FLAG_CULLED
         ya, ca, ita, fa_, fba = deepest(vec3(oct_decode(warm_a[p])), wf & 1, sA, eA, rA, sB, eB, rB, M, t)
         warm_a[p] = oct_encode(wp.vec3(ya))
         if fa_ >= scalar(1.0):
             # A's deepest point lies outside B: the pair is apart whatever B's solve gives (touching needs
             # N_B(y_A) < 1), so B's solve is skipped (in a dense pack 20-70 % of the filtered pairs are apart, each
             # costing a solve). warm_b keeps its last solution, still a point of B's surface.
-            warm_flag[p] = wp.int8(ca | (wf & 2))
+            warm_flag[p] = wp.int8(ca | (wf & WARM_B) | WARM_APART)
             if fba > 0:
                 wp.atomic_add(stats, STAT_FALLBACKS, 1)
             inf0 = (FLAG_FALLBACK * fba) | (ita << INFO_ITER_SHIFT)
@@ -650,7 +683,6 @@ def make_pair_geometry(
         yb, cb, itb, fb_, fbb = deepest(vec3(oct_decode(warm_b[p])), (wf >> 1) & 1, sB, eB, rB, sA, eA, rA, M2, t2)
         warm_b[p] = oct_encode(wp.vec3(yb))
         conv = ca * cb
-        warm_flag[p] = wp.int8(ca | (cb << 1))
         NA, gA, HA = spec.gauge_hess(ya, sA, eA)
         NB, gB, HB = spec.gauge_hess(yb, sB, eB)
         na = RA * wp.normalize(gA)
@@ -664,6 +696,10 @@ def make_pair_geometry(
             fl = FLAG_FALLBACK
             wp.atomic_add(stats, STAT_FALLBACKS, 1)
         touching = fa_ < scalar(1.0) and delta > scalar(0.0)
+        apart = WARM_APART
+        if touching:
+            apart = 0
+        warm_flag[p] = wp.int8(ca | (cb << 1) | apart)
         if wp.static(COMMON):
             if touching:
                 # start at A's support point in the deepest points' normal: the search then starts at the

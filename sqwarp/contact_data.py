@@ -24,18 +24,20 @@ class ContactData:
     Geometry outputs of the narrow phase (valid where ``status == 1``): ``normal`` (vec3, from the pair's first
     particle i to j), ``overlap`` [m], ``point_a``/``point_b`` (the deepest points on i and j, or with the
     common-normal option their support points in +-normal; world frame [m]), ``radii`` (vec2, curvature radii of
-    i and j at their points [m], unclamped), ``info`` (int32: bits 0-2 the flags, bit 0 fallback used, bit 1
-    failed, bit 2 common-normal refinement short of its tolerance; bits 3 and up the Newton iterations of both
+    i and j at their points [m], unclamped), ``info`` (int32: bits 0-3 the flags, bit 0 fallback used, bit 1
+    failed, bit 2 common-normal refinement short of its tolerance, bit 3 culled (proved apart by the separating-axis
+    test, no solve: ``NarrowphaseSettings.separating_axis_cull``); bits 4 and up the Newton iterations of both
     solves; read them with :meth:`flags_numpy` and :meth:`iterations_numpy`).
     Contact law output: ``normal_force`` [N] and ``elastic``, the contact's elastic energy [J] (Hertz 2/5 F_e delta
     plus the tangential spring energy; 0 where not touching; ``Solver.pair_elastic_energy``).
     Persistent: ``warm_a``/``warm_b`` (vec2: the direction of the last deepest point in each body's frame,
     octahedral-encoded, ``kernels/narrowphase.py:oct_encode``; the solve projects it radially onto the surface, so
     the direction is all it needs, in 8 bytes instead of 12), ``warm_flag`` (int8; bit 0: warm_a is a converged
-    solution, bit 1: warm_b is), ``hist_xi`` (tangential spring displacement, world frame
-    [m]), ``hist_es`` (its energy [J]), ``hist_rs`` (the contact radius R* of a contact that keeps its onset value,
-    ``Material.curvature_radius_update = "onset"``, 0 for none [m]; allocated only with ``onset_radius``, else
-    empty: the kernels touch it only under that rule, and 4 bytes per slot are saved otherwise).
+    solution, bit 1: warm_b is, bit 2: the pair was apart at its last evaluation), ``hist_xi`` (tangential spring
+    displacement, world frame [m]), ``hist_es`` (its energy [J]), ``hist_rs`` (the contact radius R* of a contact
+    that keeps its onset value, ``Material.curvature_radius_update = "onset"``, 0 for none [m]; allocated only with
+    ``onset_radius``, else empty: the kernels touch it only under that rule, and 4 bytes per slot are saved
+    otherwise).
     ``stats`` (int32, 4): failures after fallback, fallbacks run, unconverged common-normal refinements, (reserved),
     cumulative until reset.
     """
@@ -151,7 +153,7 @@ class ContactData:
 
     def flags_numpy(self) -> np.ndarray:
         """Per-slot flags (int32, shape (capacity,)): bit 0 fallback used, bit 1 failed, bit 2 common-normal
-        refinement short of its tolerance. Synchronises."""
+        refinement short of its tolerance, bit 3 culled (no solve: proved apart). Synchronises."""
         from sqwarp.kernels.narrowphase import INFO_ITER_SHIFT
 
         return self.info.numpy() & ((1 << INFO_ITER_SHIFT) - 1)

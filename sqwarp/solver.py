@@ -197,24 +197,17 @@ class Solver:
         self.pairs = self._new_pairs(cap)
         self.contacts = ContactData(cap, self.device, geometry=not self.fused)
         self.walls = WallArrays(model.walls, n, self.device)
-        self.settings = settings
-        self.geometry_mode = "common_normal" if settings.common_normal else "deepest_point"
-        """The particle-particle contact geometry, ``"deepest_point"`` or ``"common_normal"``."""
         self.check_interval = int(check_interval)
         is_cuda = wp.get_device(self.device).is_cuda
         self.use_graph = is_cuda if use_graph is None else (bool(use_graph) and is_cuda)
         self.closed_form_spheres = bool(closed_form_spheres) and model.all_spheres
         """Whether the closed-form sphere geometry is in use (asked for, and every particle a sphere)."""
-        spheres = self.closed_form_spheres
-        self._narrow = make_narrowphase_kernel(model.exponent_class, self.settings, precision, spheres)
-        self.deterministic = bool(deterministic)
         # the kernels with floating-point atomics into shared sums (contact forces, energies) come in a
         # deterministic variant of their own, so this solver's choice does not affect any other
-        self._contact_kernel = (
-            make_contact_kernel(model.exponent_class, self.settings, precision, self.deterministic, spheres)
-            if fused
-            else None
-        )
+        self.deterministic = bool(deterministic)
+        self._contact_kernel = None
+        self._graph = None
+        self.set_narrowphase_settings(settings)
         self._wall_kernel = make_wall_kernel(model.exponent_class)
         self._bad = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._graph = None
@@ -261,6 +254,22 @@ class Solver:
             mat.rolling_friction,
             onset,
         )
+        self._graph = None
+
+    def set_narrowphase_settings(self, settings: NarrowphaseSettings) -> None:
+        """Use other narrow-phase settings from the next step on (host side, between blocks; e.g. to compare the
+        separating-axis cull on one bed). The contact geometry mode follows ``settings.common_normal``; the warm
+        starts and histories are kept. Invalidates a captured graph."""
+        self.settings = settings
+        """The narrow-phase settings in use."""
+        self.geometry_mode = "common_normal" if settings.common_normal else "deepest_point"
+        """The particle-particle contact geometry, ``"deepest_point"`` or ``"common_normal"``."""
+        spheres = self.closed_form_spheres
+        self._narrow = make_narrowphase_kernel(self.model.exponent_class, settings, self.precision, spheres)
+        if self.fused:
+            self._contact_kernel = make_contact_kernel(
+                self.model.exponent_class, settings, self.precision, self.deterministic, spheres
+            )
         self._graph = None
 
     def set_wall_active(self, index: int, active: bool) -> None:

@@ -28,6 +28,7 @@ from narrowphase_reference import (
 )
 from sqwarp.kernels.narrowphase import (
     FLAG_CN_UNCONVERGED,
+    FLAG_CULLED,
     FLAG_FALLBACK,
     STAT_CN_UNCONVERGED,
     NarrowphaseSettings,
@@ -474,3 +475,76 @@ def test_octahedral_warm_start_encoding(device):
     u = v32 / np.linalg.norm(v32, axis=1, keepdims=True)
     ang = np.arctan2(np.linalg.norm(np.cross(u, d), axis=1), np.einsum("ij,ij->i", u, d))
     assert ang.max() < 1e-6, ang.max()
+
+
+def oct_decode_np(e: np.ndarray) -> np.ndarray:
+    """float64 numpy inverse of the octahedral map (the kernel's ``oct_decode``, written out independently)."""
+    e = np.asarray(e, np.float64)
+    x, y = e[:, 0], e[:, 1]
+    z = 1.0 - np.abs(x) - np.abs(y)
+    sx, sy = np.where(x < 0, -1.0, 1.0), np.where(y < 0, -1.0, 1.0)
+    neg = z < 0
+    return np.column_stack([np.where(neg, (1 - np.abs(y)) * sx, x), np.where(neg, (1 - np.abs(x)) * sy, y), z])
+
+
+# spheres are left out: their bounding sphere is the body, so no apart pair ever reaches a solve
+CULL_CLASSES = [(1.0, 5.0), (3.0, 2.0), (1.0 / 3.0, 2.0)]
+
+
+@pytest.mark.parametrize("A,B", CULL_CLASSES, ids=[_class_id(A, B) for A, B in CULL_CLASSES])
+def test_separating_axis_cull(device, A, B):
+    """The separating-axis cull (``NarrowphaseSettings.separating_axis_cull``) skips the solves of a pair that
+    was apart at its last evaluation while A's normal at its stored deepest point still separates the bodies.
+    Scenario: the 1,000 overlapping pairs of the class (a superball, a prolate and an oblate ellipsoid), each B
+    first pushed out along the centre line to 1.02-1.4 times its distance, then brought in over 8 evaluations to
+    0.97 of it (strides of up to 6 % of the distance, far more than a DEM step, so many pairs go from apart to
+    touching under a stale axis).
+    References: (1) the same evaluations without the cull: the status of every pair must be identical at every
+    evaluation (the cull never drops a contact nor invents one), and the touching pairs' overlaps must agree to
+    twice the oracle tolerance (each solve is within it of the truth; the two differ only by their warm starts);
+    (2) the separating-axis theorem in float64: for every culled pair the separation along the axis it used
+    (A's normal at the stored direction, decoded and evaluated in numpy with the closed-form support function)
+    must be negative. The cull must also act: it must skip at least a quarter of the evaluations of apart pairs
+    after the first (in a settled pack about 45 % of all pairs; bench/NOTES.md)."""
+    s, (xa, qa, xb, qb), _, _, _ = oracle_case(A, B)
+    K = len(xa)
+    amin = min(s.a, s.b, s.c)
+    abc, mn = np.array([s.a, s.b, s.c]), np.array([s.m, s.n])
+    rel, ab, _deg = TOLERANCES["float32"]
+    rng = np.random.default_rng(17)
+    f0, f1, S = rng.uniform(1.02, 1.4, K), 0.97, 8
+    on, off = NarrowphaseSettings(), NarrowphaseSettings(separating_axis_cull=False)
+    assert on.separating_axis_cull
+    c_on, c_off = ContactData(K, device), ContactData(K, device)
+    RA, RB = rotation_matrix(qa), rotation_matrix(qb)
+    culled_total = apart_total = 0
+    for k in range(S):
+        xbk = r32(xa + (xb - xa) * (f0 + (f1 - f0) * k / (S - 1))[:, None])
+        warm_before = c_on.warm_a.numpy().copy()
+        _run(s, s, xa, qa, xbk, qb, device, contacts=c_on, settings=on)
+        _run(s, s, xa, qa, xbk, qb, device, contacts=c_off, settings=off)
+        st_on, st_off = c_on.status.numpy(), c_off.status.numpy()
+        np.testing.assert_array_equal(st_on, st_off, err_msg=f"evaluation {k}")
+        touching = st_on == 1
+        ov_on, ov_off = c_on.overlap.numpy()[touching], c_off.overlap.numpy()[touching]
+        d = np.abs(ov_on - ov_off)
+        assert np.all((d < 2 * rel * np.abs(ov_off)) | (d < 2 * ab * amin)), f"evaluation {k}: {d.max():.3e}"
+        culled = (c_on.flags_numpy() & FLAG_CULLED) != 0
+        assert not np.any(culled & touching)
+        if k == 0:
+            assert not culled.any()  # no pair has a stored solution yet
+        else:
+            apart_total += int(np.sum(~touching))
+            culled_total += int(culled.sum())
+        if culled.any():
+            # the axis the kernel used: A's outward normal at the stored direction (kept by the culled step)
+            np.testing.assert_array_equal(c_on.warm_a.numpy()[culled], warm_before[culled])
+            y = oct_decode_np(warm_before[culled]) * s.a
+            y = y / gauge(y, abc, mn)[:, None]
+            nb = gauge_grad(y, abc, mn)
+            n = np.einsum("kij,kj->ki", RA[culled], nb / np.linalg.norm(nb, axis=1, keepdims=True))
+            hA = support_value(np.einsum("kji,kj->ki", RA[culled], n), abc, mn)
+            hB = support_value(np.einsum("kji,kj->ki", RB[culled], -n), abc, mn)
+            o = hA + hB - np.einsum("ki,ki->k", n, xbk[culled] - xa[culled])
+            assert o.max() < 0.0, f"evaluation {k}: a culled pair is not separated along its axis ({o.max():.3e})"
+    assert culled_total >= 0.25 * apart_total > 0, (culled_total, apart_total)

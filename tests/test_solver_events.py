@@ -133,6 +133,44 @@ def test_closed_form_spheres_selected_and_equal(device):
         assert np.abs(a - b).max() < 1e-5 * 0.6
 
 
+def test_separating_axis_cull_same_collision(device):
+    """The narrow phase's separating-axis cull (on by default) against the same run without it (the unoptimised
+    reference): an oblique collision of two spinning prolate ellipsoids (A = 3), apart for about 350 steps of
+    approach (culled once they pass the bounding-sphere and box filters and their first solve), in contact for
+    about 150, then apart again. The cull never changes whether a pair touches (``test_narrowphase.py``), only
+    the warm starts of the contact's first solves, which converge to the solver's tolerance (2e-5 on the sine of
+    the normal's error) either way: the final velocities and spins (as surface speeds, times the long semi-axis)
+    must agree to 1e-4 of the impact speed (5 x that tolerance: a normal error of 2e-5 rad per step moves the
+    impulse by 2e-5 of itself, and the errors of separate steps do not add coherently). The cull must have acted
+    during the approach (``FLAG_CULLED`` in ``contact_geometry``)."""
+    from sqwarp.kernels.narrowphase import FLAG_CULLED, NarrowphaseSettings
+
+    shape = Superquadric.from_aspect(3.0, 2.0, 0.01)
+    mat = Material(density=2500.0, youngs_modulus=5.0e6, poisson_ratio=0.3, restitution=0.5, friction=0.4)
+    out, culled = {}, {}
+    for cull in (True, False):
+        model = Model.from_shapes([shape, shape], material=mat, device=device, gravity=(0.0, 0.0, 0.0))
+        st = State(2, device)
+        gap = 2.0 * shape.a + 0.0015  # side by side (long axes along z), 1.5 mm apart along x, 4 mm offset in y
+        x = np.array([[0.0, 0.0, 0.0], [gap, 0.004, 0.0]])
+        tilt = np.array([0.0, np.sin(0.15), 0.0, np.cos(0.15)])  # B tilted 17 degrees about y
+        q = np.array([[0.0, 0.0, 0.0, 1.0], tilt])
+        v = np.array([[0.3, 0.0, 0.0], [-0.3, 0.0, 0.0]])
+        w = np.array([[0.0, 0.0, 10.0], [0.0, 5.0, 0.0]])
+        st.set_from_numpy(x, q, v=v, w=w)
+        solver = Solver(model, 1.0e-5, check_interval=50, settings=NarrowphaseSettings(separating_axis_cull=cull))
+        solver.simulate(st, 100)  # approaching, apart
+        assert int((solver.contacts.status.numpy() == 1).sum()) == 0
+        culled[cull] = int(((solver.contact_geometry(st).flags_numpy() & FLAG_CULLED) != 0).sum())
+        solver.simulate(st, 900)  # contact from about 1.3 ms, apart again by 10 ms
+        assert int((solver.contacts.status.numpy() == 1).sum()) == 0
+        out[cull] = (st.v.numpy().astype(np.float64), st.w.numpy().astype(np.float64) * shape.c)
+    assert culled[True] == 1 and culled[False] == 0
+    assert np.abs(out[True][0] - v).max() > 0.05  # they did collide
+    for a, b in zip(out[True], out[False]):
+        assert np.abs(a - b).max() < 1e-4 * 0.6
+
+
 def test_bad_time_step_rejected():
     """The solver refuses a non-positive or non-finite time step with a clear message."""
     model, _ = _pack("cpu")
