@@ -5,7 +5,8 @@
 #   core   : when device time is short: the tests of this session's changes and the CPU/CUDA agreement, then "all"
 #   all    : the throughput study in one call (1e4, 23,000 fused and two-kernel, 1e5, 1e6 with the host snapshot),
 #            with kernel profiles of the small cases
-#   cull   : the separating-axis cull on and off on the same settled 1e6 A3-B2 and A1-B5 beds (profiled), 1e6 A1-B2
+#   cull   : the separating-axis cull and the compacted stage, on and off on the same settled 1e6 A3-B2 and A1-B5
+#            beds (profiled), then 1e6 A1-B2
 #   extra  : N = 1e7, the float64 narrow phase at 1e5, the conservative option at 1e5, short-column cases timed
 #   bench  : throughput at N = 1e4, 1e5 (+ the example_dem baseline); bench1m: N = 1e6
 #   bench1m_host: N = 1e6 with the rollback snapshot in pinned host memory (device memory per particle)
@@ -98,13 +99,13 @@ case "$1" in
     B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 --two-kernel
     ;;
   cull)
-    # session 7: the separating-axis cull's gain on the settled 1e6 beds (each timed with the cull, then without it
-    # on the same bed, --compare-cull), with a kernel profile of each setting, then 1e6 A1-B2 (closed-form spheres);
-    # within BUDGET seconds
+    # session 7: the separating-axis cull and the compacted contact stage on the settled 1e6 beds (the default, then
+    # on the same bed the fused kernel with the cull and without either, --compare), each profiled, then 1e6 A1-B2
+    # (closed-form spheres); within BUDGET seconds
     end=$(( $(date +%s) + ${BUDGET:-540} ))
     L="$OUT/bench_cull.log"
     : > "$L"
-    for args in "--n 1000000 --shapes A3-B2 A1-B5 --steps 200 --settle-steps 15000 --compare-cull --profile 50" \
+    for args in "--n 1000000 --shapes A3-B2 A1-B5 --steps 200 --settle-steps 15000 --compare nocompact neither --profile 50 --baseline .gpu/example_dem.py" \
                 "--n 1000000 --shapes A1-B2 --steps 200 --settle-steps 6000"; do
       left=$(( end - $(date +%s) ))
       [ $left -le 10 ] && { echo "out of time before: $args" | tee -a "$L"; break; }

@@ -53,11 +53,13 @@ def build_case(
     conservative: bool = False,
     iterative_spheres: bool = False,
     cull: bool = True,
+    compact: bool = True,
 ):
     """A model, state and solver for ``n`` particles on a lattice in a box (floor + 4 side walls); with
     ``conservative`` the common-normal contact geometry and the contact radius kept from each contact's onset;
     with ``iterative_spheres`` spheres (A1-B2) go through the deepest-point iterations, not the closed form;
-    ``cull`` is the narrow phase's separating-axis cull (``NarrowphaseSettings.separating_axis_cull``)."""
+    ``cull`` is the narrow phase's separating-axis cull (``NarrowphaseSettings.separating_axis_cull``), ``compact``
+    the compacted contact stage (``Solver(compact=...)``)."""
     from sqwarp.kernels.narrowphase import NarrowphaseSettings
 
     from sqwarp.model import Material, Model
@@ -109,6 +111,7 @@ def build_case(
         contact_geometry="common_normal" if conservative else "deepest_point",
         closed_form_spheres=not iterative_spheres,
         settings=NarrowphaseSettings(separating_axis_cull=cull),
+        compact=compact,
     )
     return model, state, solver
 
@@ -129,10 +132,11 @@ def run_case(
     conservative: bool = False,
     iterative_spheres: bool = False,
     cull: bool = True,
-    compare_cull: bool = False,
+    compact: bool = True,
+    compare: tuple[str, ...] = (),
 ) -> list[dict]:
-    """Build, settle and time one case; returns its result, and with ``compare_cull`` also the result of the
-    other cull setting timed next on the same settled bed (``same_bed_as``)."""
+    """Build, settle and time one case; returns its result, then those of the ``compare`` variants (``VARIANTS``)
+    timed one after the other on the same settled bed (``same_bed_as``: the first result)."""
     A, B = parse_shape(tag)
     dev = wp.get_device(device)
     gc.collect()
@@ -152,6 +156,7 @@ def run_case(
         conservative=conservative,
         iterative_spheres=iterative_spheres,
         cull=cull,
+        compact=compact,
     )
     t0 = time.perf_counter()
     solver.simulate(state, settle_steps)  # settling (includes compilation and the first graph capture)
@@ -160,16 +165,22 @@ def run_case(
     r = time_steps(tag, model, state, solver, steps, mem0, profile_steps)
     r.update(settle_steps=settle_steps, settle_wall_time_s=t_settle, snapshot=snapshot, skin_factor=skin_factor)
     out = [r]
-    if compare_cull:
+    first = {k: v for k, v in r.items() if k != "profile"}
+    for name in compare:
         from dataclasses import replace
 
-        solver.set_narrowphase_settings(replace(solver.settings, separating_axis_cull=not cull))
+        vcull, vcompact = VARIANTS[name]
+        solver.set_narrowphase_settings(replace(solver.settings, separating_axis_cull=vcull), compact=vcompact)
         r2 = time_steps(tag, model, state, solver, steps, None, profile_steps)
-        r2.update(settle_steps=settle_steps, snapshot=snapshot, skin_factor=skin_factor, same_bed_as=dict(r))
-        r2["same_bed_as"].pop("profile", None)
+        r2.update(settle_steps=settle_steps, snapshot=snapshot, skin_factor=skin_factor, same_bed_as=first)
+        r2["variant"] = name
         r2["device_memory_bytes_per_particle"] = r["device_memory_bytes_per_particle"]
         out.append(r2)
     return out
+
+
+# --compare variants: (separating-axis cull, compacted contact stage)
+VARIANTS = {"default": (True, True), "nocull": (False, True), "nocompact": (True, False), "neither": (False, False)}
 
 
 def time_steps(tag: str, model, state, solver, steps: int, mem0: int | None, profile_steps: int) -> dict:
@@ -237,6 +248,7 @@ def time_steps(tag: str, model, state, solver, steps: int, mem0: int | None, pro
         "curvature_radius_update": model.material.curvature_radius_update,
         "common_normal_unconverged_rate": float(st1[2] - st0[2]) / solves,
         "separating_axis_cull": solver.settings.separating_axis_cull,
+        "compacted_contact_stage": solver.compact,
         # share of the stored pairs the cull proved apart without a solve, in one evaluation after the timing
         "culled_fraction_of_pairs": float(np.mean((flags & FLAG_CULLED) != 0)) if count else 0.0,
         "pair_list_capacity_per_particle": solver.pairs.capacity / n,
@@ -338,10 +350,13 @@ def main() -> None:
         help="spheres through the deepest-point iterations instead of the closed form (its gain)",
     )
     ap.add_argument("--no-cull", action="store_true", help="without the narrow phase's separating-axis cull (its gain)")
+    ap.add_argument("--no-compact", action="store_true", help="the fused contact kernel without compaction")
     ap.add_argument(
-        "--compare-cull",
-        action="store_true",
-        help="also time the other cull setting on the same settled bed, right after (a second JSON, *_samebed)",
+        "--compare",
+        nargs="+",
+        default=[],
+        choices=sorted(VARIANTS),
+        help="also time these variants on the same settled bed, one after the other (JSON *_samebed_<variant>)",
     )
     ap.add_argument(
         "--profile", type=int, default=0, metavar="STEPS", help="also time each kernel over STEPS uncaptured steps"
@@ -385,7 +400,8 @@ def main() -> None:
                 args.conservative,
                 args.iterative_spheres,
                 cull=not args.no_cull,
-                compare_cull=args.compare_cull,
+                compact=not args.no_compact,
+                compare=tuple(args.compare),
             )
             suffix = ("_hostsnap" if args.snapshot == "host" else "") + ("_np64" if args.precision == "float64" else "")
             suffix += "" if args.pair_filter == "auto" else f"_{args.pair_filter}"
@@ -397,7 +413,9 @@ def main() -> None:
                     r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
                     r["ratio_to_example_dem"] = r["particle_steps_per_s"] / base["particle_steps_per_s"]
                 rows.append(r)
-                tail = suffix + ("" if r["separating_axis_cull"] else "_nocull") + ("_samebed" if k else "")
+                tail = suffix + ("" if r["separating_axis_cull"] else "_nocull")
+                tail += "" if r["compacted_contact_stage"] or not r["separating_axis_cull"] else "_nocompact"
+                tail += f"_samebed_{r['variant']}" if k else ""
                 name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}{tail}.json"
                 with open(os.path.join(args.out, name), "w") as fh:
                     json.dump(r, fh, indent=2)
@@ -405,8 +423,10 @@ def main() -> None:
                     f"{r['device_name']:>24s} {tag:>8s} N={n:>8d}  {r['particle_steps_per_s']:.3e} particle-steps/s  "
                     f"{r['steps_per_s']:.1f} steps/s  Z={r['contacts_per_particle']:.2f}  "
                     f"iters={r['mean_newton_iterations_per_contact']:.2f}  fail={r['failure_rate']:.1e}  "
-                    f"cull={'on' if r['separating_axis_cull'] else 'off'} ({r['culled_fraction_of_pairs']:.0%} culled)"
-                    + ("  same bed" if k else ""),
+                    f"cull={'on' if r['separating_axis_cull'] else 'off'} "
+                    f"({r['culled_fraction_of_pairs']:.0%} culled)  "
+                    f"compact={'on' if r['compacted_contact_stage'] else 'off'}"
+                    + (f"  same bed: {r['variant']}" if k else ""),
                     flush=True,
                 )
                 if r["profile"]:

@@ -61,6 +61,10 @@ from sqwarp.kernels.superquadric import Types, precision_types, shape_funcs
 
 STATUS_NONE = 0
 STATUS_CONTACT = 1
+# what the prefilter of a pair (``make_pair_stages``) decides
+PREFILTER_PENDING = 0  # the pair needs the solves
+PREFILTER_FILTERED = 1  # the bounding-sphere or box filter rejects it
+PREFILTER_CULLED = 2  # the separating-axis cull proves it apart
 FLAG_FALLBACK = 1
 FLAG_FAILED = 2
 FLAG_CN_UNCONVERGED = 4
@@ -538,6 +542,7 @@ def _make_common_normal(spec, settings: NarrowphaseSettings):
     return common_normal
 
 
+_STAGES: dict = {}
 _GEOMETRY: dict = {}
 _KERNELS: dict = {}
 
@@ -579,7 +584,46 @@ def make_pair_geometry(
     WIDE = precision != "float32"
 
     @wp.func
-    def pair_geometry(
+    def _setup(
+        p: int,
+        pair_i: wp.array(dtype=wp.int32),
+        pair_j: wp.array(dtype=wp.int32),
+        x: wp.array(dtype=wp.vec3),
+        q: wp.array(dtype=wp.quat),
+        semi_axes: wp.array(dtype=wp.vec3),
+        exponents_: wp.array(dtype=wp.vec2),
+        equivalent_radius: wp.array(dtype=float),
+    ):
+        """The pair's data in the solve's precision, and the frames (A's body frame -> B's: z = M y + t)."""
+        i = pair_i[p]
+        j = pair_j[p]
+        qa = q[i]
+        qb = q[j]
+        # the solve's precision: the conversions below are identities in float32, widenings in float64
+        qA = quat(qa)
+        qB = quat(qb)
+        if wp.static(WIDE):
+            # a float32 unit quaternion is unit only to ~1e-7, and quat_to_matrix assumes |q| = 1
+            qA = wp.normalize(qA)
+            qB = wp.normalize(qB)
+        XA = vec3(x[i])
+        XB = vec3(x[j])
+        D = XB - XA
+        sA = vec3(semi_axes[i])
+        sB = vec3(semi_axes[j])
+        eA = vec2(exponents_[i])
+        eB = vec2(exponents_[j])
+        rA = scalar(equivalent_radius[i])
+        rB = scalar(equivalent_radius[j])
+        RA = wp.quat_to_matrix(qA)
+        RB = wp.quat_to_matrix(qB)
+        # A's body frame -> B's body frame: z = M y + t
+        M = wp.transpose(RB) * RA
+        t = -(wp.transpose(RB) * D)
+        return XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t
+
+    @wp.func
+    def prefilter(
         p: int,
         pair_i: wp.array(dtype=wp.int32),
         pair_j: wp.array(dtype=wp.int32),
@@ -590,67 +634,24 @@ def make_pair_geometry(
         bounding_radius: wp.array(dtype=float),
         equivalent_radius: wp.array(dtype=float),
         warm_a: wp.array(dtype=wp.vec2),
-        warm_b: wp.array(dtype=wp.vec2),
         warm_flag: wp.array(dtype=wp.int8),
-        stats: wp.array(dtype=wp.int32),
-    ):
+    ) -> int:
+        """PREFILTER_PENDING if the pair needs the solves, PREFILTER_FILTERED if the bounding-sphere or box filter
+        rejects it, PREFILTER_CULLED if the separating-axis cull proves it apart. Reads only."""
         i = pair_i[p]
         j = pair_j[p]
         xa = x[i]
         xb = x[j]
-        d = xb - xa
-        zero3 = wp.vec3(0.0)
-        if wp.length(d) >= bounding_radius[i] + bounding_radius[j]:
-            return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
-        if wp.static(SPHERES):
-            # two spheres: the deepest points lie on the centre line (closed form, in the solve's precision)
-            SD = vec3(xb) - vec3(xa)
-            dist = wp.length(SD)
-            sn = vec3(scalar(0.0), scalar(0.0), scalar(1.0))  # coincident centres: any direction will do
-            if dist > scalar(0.0):
-                sn = SD / dist
-            ra = scalar(semi_axes[i][0])
-            rb = scalar(semi_axes[j][0])
-            sdelta = ra + rb - dist
-            if sdelta <= scalar(0.0):
-                return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
-            spa = vec3(xa) + sn * ra
-            spb = vec3(xb) - sn * rb
-            srr = wp.vec2(float(ra), float(rb))
-            return STATUS_CONTACT, wp.vec3(sn), float(sdelta), wp.vec3(spa), wp.vec3(spb), srr, int(0)
-        qa = q[i]
-        qb = q[j]
-        abcA = semi_axes[i]
-        abcB = semi_axes[j]
-        if obb_overlap(xa, qa, abcA, xb, qb, abcB) == 0:
-            return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
-        # the solve's precision: the conversions below are identities in float32, widenings in float64
-        qA = quat(qa)
-        qB = quat(qb)
-        if wp.static(WIDE):
-            # a float32 unit quaternion is unit only to ~1e-7, and quat_to_matrix assumes |q| = 1
-            qA = wp.normalize(qA)
-            qB = wp.normalize(qB)
-        XA = vec3(xa)
-        XB = vec3(xb)
-        D = XB - XA
-        sA = vec3(abcA)
-        sB = vec3(abcB)
-        eA = vec2(exponents_[i])
-        eB = vec2(exponents_[j])
-        rA = scalar(equivalent_radius[i])
-        rB = scalar(equivalent_radius[j])
-        RA = wp.quat_to_matrix(qA)
-        RB = wp.quat_to_matrix(qB)
-        # A's body frame -> B's body frame: z = M y + t
-        M = wp.transpose(RB) * RA
-        t = -(wp.transpose(RB) * D)
-        # warm_flag: WARM_A, WARM_B (converged warm starts), WARM_APART (apart at the last evaluation); the warm
-        # starts are stored as directions (octahedral, 8 bytes): the solve projects its start radially onto the
-        # surface anyway
-        wf = int(warm_flag[p])
+        if wp.length(xb - xa) >= bounding_radius[i] + bounding_radius[j]:
+            return PREFILTER_FILTERED
+        if obb_overlap(xa, q[i], semi_axes[i], xb, q[j], semi_axes[j]) == 0:
+            return PREFILTER_FILTERED
         if wp.static(CULL):
+            wf = int(warm_flag[p])
             if (wf & (WARM_A | WARM_APART)) == (WARM_A | WARM_APART):
+                XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t = _setup(
+                    p, pair_i, pair_j, x, q, semi_axes, exponents_, equivalent_radius
+                )
                 # separating axis n = A's outward normal at its stored deepest point (the direction in which A
                 # came closest to B at the last solve). By the separating-axis theorem the convex bodies are
                 # apart if o(n) = h_A(n) + h_B(-n) - n . (x_B - x_A) < 0 (h: support functions, exact for any
@@ -665,7 +666,34 @@ def make_pair_geometry(
                 sep = scalar(1.0) / glen + wp.dot(nB, spec.support(nB, sB, eB)) - wp.dot(RA * nA, D)
                 if sep < -wp.static(scalar(CULL_MARGIN)) * (rA + rB):
                     # still apart: no solve; the warm start and its flags are kept for the next step
-                    return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), FLAG_CULLED
+                    return PREFILTER_CULLED
+        return PREFILTER_PENDING
+
+    @wp.func
+    def solve(
+        p: int,
+        pair_i: wp.array(dtype=wp.int32),
+        pair_j: wp.array(dtype=wp.int32),
+        x: wp.array(dtype=wp.vec3),
+        q: wp.array(dtype=wp.quat),
+        semi_axes: wp.array(dtype=wp.vec3),
+        exponents_: wp.array(dtype=wp.vec2),
+        bounding_radius: wp.array(dtype=float),
+        equivalent_radius: wp.array(dtype=float),
+        warm_a: wp.array(dtype=wp.vec2),
+        warm_b: wp.array(dtype=wp.vec2),
+        warm_flag: wp.array(dtype=wp.int8),
+        stats: wp.array(dtype=wp.int32),
+    ):
+        """Both deepest-point solves and the geometry of a pair the prefilter passed (see make_pair_geometry)."""
+        zero3 = wp.vec3(0.0)
+        XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t = _setup(
+            p, pair_i, pair_j, x, q, semi_axes, exponents_, equivalent_radius
+        )
+        # warm_flag: WARM_A, WARM_B (converged warm starts), WARM_APART (apart at the last evaluation); the warm
+        # starts are stored as directions (octahedral, 8 bytes): the solve projects its start radially onto the
+        # surface anyway
+        wf = int(warm_flag[p])
         ya, ca, ita, fa_, fba = deepest(vec3(oct_decode(warm_a[p])), wf & 1, sA, eA, rA, sB, eB, rB, M, t)
         warm_a[p] = oct_encode(wp.vec3(ya))
         if fa_ >= scalar(1.0):
@@ -741,8 +769,86 @@ def make_pair_geometry(
             ov = float(delta)
         return st, wp.vec3(n), ov, wp.vec3(pa), wp.vec3(pb), rr, inf
 
+    @wp.func
+    def pair_geometry(
+        p: int,
+        pair_i: wp.array(dtype=wp.int32),
+        pair_j: wp.array(dtype=wp.int32),
+        x: wp.array(dtype=wp.vec3),
+        q: wp.array(dtype=wp.quat),
+        semi_axes: wp.array(dtype=wp.vec3),
+        exponents_: wp.array(dtype=wp.vec2),
+        bounding_radius: wp.array(dtype=float),
+        equivalent_radius: wp.array(dtype=float),
+        warm_a: wp.array(dtype=wp.vec2),
+        warm_b: wp.array(dtype=wp.vec2),
+        warm_flag: wp.array(dtype=wp.int8),
+        stats: wp.array(dtype=wp.int32),
+    ):
+        zero3 = wp.vec3(0.0)
+        if wp.static(SPHERES):
+            i = pair_i[p]
+            j = pair_j[p]
+            xa = x[i]
+            xb = x[j]
+            if wp.length(xb - xa) >= bounding_radius[i] + bounding_radius[j]:
+                return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
+            # two spheres: the deepest points lie on the centre line (closed form, in the solve's precision)
+            SD = vec3(xb) - vec3(xa)
+            dist = wp.length(SD)
+            sn = vec3(scalar(0.0), scalar(0.0), scalar(1.0))  # coincident centres: any direction will do
+            if dist > scalar(0.0):
+                sn = SD / dist
+            ra = scalar(semi_axes[i][0])
+            rb = scalar(semi_axes[j][0])
+            sdelta = ra + rb - dist
+            if sdelta <= scalar(0.0):
+                return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
+            spa = vec3(xa) + sn * ra
+            spb = vec3(xb) - sn * rb
+            srr = wp.vec2(float(ra), float(rb))
+            return STATUS_CONTACT, wp.vec3(sn), float(sdelta), wp.vec3(spa), wp.vec3(spb), srr, int(0)
+        code = prefilter(
+            p, pair_i, pair_j, x, q, semi_axes, exponents_, bounding_radius, equivalent_radius, warm_a, warm_flag
+        )
+        if code == PREFILTER_FILTERED:
+            return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
+        if code == PREFILTER_CULLED:
+            return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), FLAG_CULLED
+        return solve(
+            p,
+            pair_i,
+            pair_j,
+            x,
+            q,
+            semi_axes,
+            exponents_,
+            bounding_radius,
+            equivalent_radius,
+            warm_a,
+            warm_b,
+            warm_flag,
+            stats,
+        )
+
     _GEOMETRY[key] = pair_geometry
+    _STAGES[key] = (prefilter, solve)
     return pair_geometry
+
+
+def make_pair_stages(
+    exponents: tuple[float, float] | None,
+    settings: NarrowphaseSettings | None = None,
+    precision: str = "float32",
+):
+    """The two halves of :func:`make_pair_geometry`'s function (not for the closed-form spheres), for the compacted
+    contact stage (``contact_step.py``): ``prefilter(p, pair_i, pair_j, x, q, semi_axes, exponents,
+    bounding_radius, equivalent_radius, warm_a, warm_flag) -> int`` (``PREFILTER_PENDING``, ``_FILTERED`` or
+    ``_CULLED``; reads only), and ``solve(p, <pair_geometry's arguments>)``, the solves and geometry of a pair the
+    prefilter passed, with ``pair_geometry``'s outputs. ``pair_geometry`` is exactly the one, then the other."""
+    settings = settings or NarrowphaseSettings()
+    make_pair_geometry(exponents, settings, precision, False)
+    return _STAGES[(exponents, settings, precision, False)]
 
 
 def make_narrowphase_kernel(

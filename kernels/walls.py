@@ -75,6 +75,7 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
         tsum = wp.vec3(0.0)
         dsum = float(0.0)
         wsum = float(0.0)
+        any_touch = int(0)
         for k in range(nw):
             h = i * nw + k
             nrm = wall_normal[k]
@@ -146,15 +147,21 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
                     wsum = wsum + wp.dot(fc, wall_velocity[k]) * dt
                     wall_normal_force[h] = fn
                     wall_elastic[h] = el
-            if touching == 0:
+                    wall_contact[h] = wp.int8(1)
+                    any_touch = 1
+            if touching == 0 and wall_contact[h] != wp.int8(0):
+                # a contact just ended: clear its history and outputs. Entries whose flag is already 0 are clear
+                # (the flag is saved and restored with the histories: Solver._persistent_arrays), so most entries,
+                # far from their wall, cost a 1-byte read and no writes
                 hist_xi[h] = wp.vec3(0.0)
                 hist_es[h] = 0.0
                 if law.radius_at_onset != 0:
                     hist_rs[h] = 0.0
                 wall_normal_force[h] = 0.0
                 wall_elastic[h] = 0.0
-            wall_contact[h] = wp.int8(touching)
-        if nw > 0:
+                wall_contact[h] = wp.int8(0)
+        if any_touch != 0:
+            # only this thread adds wall terms to particle i, and a particle touching no wall adds zeros
             wp.atomic_add(f, i, fsum)
             wp.atomic_add(torque, i, tsum)
             wp.atomic_add(dissipated, i, wp.float64(dsum))

@@ -266,8 +266,18 @@ def run(
         model, state, solver = _build_collapse(
             cfg, device, x, arrays["q"], arrays["v"], arrays["w"], capacity=int(meta["capacity"])
         )
-        for a, name in zip(solver._persistent_arrays(state), meta["persistent_names"]):
-            a.assign(arrays[name])
+        persistent = solver._persistent_arrays(state)
+        names = meta["persistent_names"]
+        saved = [arrays.get(name) for name in names]
+        if len(names) != len(persistent) or any(
+            s is None or s.shape != a.numpy().shape or s.dtype != a.numpy().dtype for a, s in zip(persistent, saved)
+        ):
+            raise RunDirError(
+                f"--resume: {ck_path} was written by another version of sqwarp (its solver arrays do not match this "
+                "one's); rerun without --resume, or with --overwrite"
+            )
+        for a, s in zip(persistent, saved):
+            a.assign(s)
         solver._built = True
         solver.diagnostics.narrow_failures = int(meta["narrow_failures"])
         solver.diagnostics.narrow_fallbacks = int(meta["narrow_fallbacks"])

@@ -33,7 +33,12 @@ from sqwarp.kernels.contact_force import (
     launch_pair_forces,
     make_contact_law,
 )
-from sqwarp.kernels.contact_step import launch_contact_step, make_contact_kernel
+from sqwarp.kernels.contact_step import (
+    launch_compacted_contact_step,
+    launch_contact_step,
+    make_compacted_contact_kernels,
+    make_contact_kernel,
+)
 from sqwarp.kernels.integrate import integrate_particles
 from sqwarp.kernels.narrowphase import NarrowphaseSettings, launch_narrowphase, make_narrowphase_kernel
 from sqwarp.kernels.superquadric import PRECISIONS
@@ -148,6 +153,11 @@ class Solver:
             geometry in closed form (centre line, ``delta = a_A + a_B - |x_B - x_A|``) instead of by the
             deepest-point iterations, which converge to it (default True; either geometry serves both options
             of ``contact_geometry``, as the two coincide for spheres).
+        compact: run the fused stage as two launches, a cheap prefilter of every slot that lists the pairs
+            needing the solves, then the solves and contact law of the listed pairs only (default True; bitwise
+            equal on the CPU; on the GPU the solves then run in warps of pairs that need them). Not used with
+            ``fused=False``, the closed-form spheres (no solves) or ``deterministic`` (the list order varies
+            on the GPU); :attr:`compact` says whether it is in use.
     """
 
     def __init__(
@@ -167,6 +177,7 @@ class Solver:
         pair_filter: str = "auto",
         contact_geometry: str | None = None,
         closed_form_spheres: bool = True,
+        compact: bool = True,
     ) -> None:
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive finite time step [s], got {dt}")
@@ -206,6 +217,9 @@ class Solver:
         # deterministic variant of their own, so this solver's choice does not affect any other
         self.deterministic = bool(deterministic)
         self._contact_kernel = None
+        self._compact_kernels = None
+        self._compact_asked = bool(compact)
+        self._active_count = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._graph = None
         self.set_narrowphase_settings(settings)
         self._wall_kernel = make_wall_kernel(model.exponent_class)
@@ -256,10 +270,11 @@ class Solver:
         )
         self._graph = None
 
-    def set_narrowphase_settings(self, settings: NarrowphaseSettings) -> None:
-        """Use other narrow-phase settings from the next step on (host side, between blocks; e.g. to compare the
-        separating-axis cull on one bed). The contact geometry mode follows ``settings.common_normal``; the warm
-        starts and histories are kept. Invalidates a captured graph."""
+    def set_narrowphase_settings(self, settings: NarrowphaseSettings, compact: bool | None = None) -> None:
+        """Use other narrow-phase settings (and with ``compact`` not None, switch the compacted contact stage)
+        from the next step on (host side, between blocks; e.g. to compare variants on one bed). The contact
+        geometry mode follows ``settings.common_normal``; the warm starts and histories are kept. Invalidates a
+        captured graph."""
         self.settings = settings
         """The narrow-phase settings in use."""
         self.geometry_mode = "common_normal" if settings.common_normal else "deepest_point"
@@ -270,6 +285,13 @@ class Solver:
             self._contact_kernel = make_contact_kernel(
                 self.model.exponent_class, settings, self.precision, self.deterministic, spheres
             )
+        if compact is not None:
+            self._compact_asked = bool(compact)
+        self.compact = self._compact_asked and self.fused and not spheres and not self.deterministic
+        """Whether the compacted contact stage is in use (asked for, fused, iterative geometry, not
+        deterministic)."""
+        cls = self.model.exponent_class
+        self._compact_kernels = make_compacted_contact_kernels(cls, settings, self.precision) if self.compact else None
         self._graph = None
 
     def set_wall_active(self, index: int, active: bool) -> None:
@@ -311,7 +333,11 @@ class Solver:
 
     def _pair_contacts(self, state: State, dt: float) -> None:
         """Narrow phase and contact law of every candidate pair (fused kernel or the two-kernel path)."""
-        if self.fused:
+        if self.compact:
+            launch_compacted_contact_step(
+                self._compact_kernels, self.model, state, self.pairs, self.contacts, self.law_pp, dt, self._active_count
+            )
+        elif self.fused:
             launch_contact_step(self._contact_kernel, self.model, state, self.pairs, self.contacts, self.law_pp, dt)
         else:
             launch_narrowphase(self._narrow, self.model, state, self.pairs, self.contacts)
@@ -351,7 +377,8 @@ class Solver:
         p, c, w = self.pairs, self.contacts, self.walls
         arrs = [state.x, state.x_res, state.q, state.v, state.w, state.f, state.t, state.dissipated]
         arrs += [getattr(c, name) for name in c.persistent_names()]
-        arrs += [w.point, w.velocity, w.active, w.hist_xi, w.hist_es, w.hist_rs, w.work]
+        # the wall contact flags with the histories: the wall kernel clears an entry only where its flag is set
+        arrs += [w.point, w.velocity, w.active, w.hist_xi, w.hist_es, w.hist_rs, w.contact, w.work]
         arrs += p.persistent_arrays()
         return arrs
 

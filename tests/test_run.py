@@ -12,7 +12,7 @@ import pytest
 
 from sqwarp.cli import main
 from sqwarp.config import dumps_toml, load_config
-from sqwarp.runner import RunAborted, run
+from sqwarp.runner import RunAborted, RunDirError, run
 
 TINY = {
     "run": {"name": "tiny", "kind": "column", "seed": 3},
@@ -170,6 +170,25 @@ def test_resume_reproduces_uninterrupted(tiny_run, tmp_path, device):
         assert np.array_equal(a["series/time"][...], b["series/time"][...])
         assert np.array_equal(a["series/dissipated_energy"][...], b["series/dissipated_energy"][...])
     assert res.summary["run"]["resumed"] is True
+
+
+def test_resume_refuses_mismatched_checkpoint(tmp_path, device):
+    """A checkpoint whose solver arrays do not match this version's (here one array stored with another dtype, as
+    a checkpoint of an older layout would be) is refused with a clear error naming --resume, before anything is
+    written: the checkpoint is left as it was."""
+    from sqwarp.io.h5 import read_checkpoint, write_checkpoint
+
+    out = tmp_path / "old"
+    with pytest.raises(RunAborted):
+        run(_tiny(device), out=out, device=device, progress=False, abort_after_checkpoints=1)
+    arrays, meta = read_checkpoint(out / "checkpoint.h5")
+    name = next(n for n in meta["persistent_names"] if arrays[n].dtype == np.int8)
+    arrays[name] = arrays[name].astype(np.int32)
+    write_checkpoint(out / "checkpoint.h5", arrays, meta)
+    before = (out / "checkpoint.h5").read_bytes()
+    with pytest.raises(RunDirError, match="another version of sqwarp"):
+        run(_tiny(device), out=out, device=device, progress=False, resume=True)
+    assert (out / "checkpoint.h5").read_bytes() == before
 
 
 def test_cli_run_and_no_overwrite(tmp_path, capsys, device):
