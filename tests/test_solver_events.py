@@ -223,14 +223,17 @@ def test_fused_contact_kernel_equals_two_kernel_path(device):
             assert np.abs(a - b).max() < 1e-5
 
 
-@pytest.mark.parametrize("bed", ["elongated", "blocky"])
-def test_compacted_contact_stage_equals_fused(device, bed):
+@pytest.mark.parametrize(
+    "bed,precision,steps", [("elongated", "float32", 1500), ("blocky", "float32", 1500), ("elongated", "float64", 1000)]
+)
+def test_compacted_contact_stage_equals_fused(device, bed, precision, steps):
     """The compacted contact stage (the default: a prefilter of every slot listing the pairs that need the solves,
     then the solves and contact law of the listed pairs) against the single fused kernel (``compact=False``, the
     unoptimised reference): both call the same device functions (``make_pair_stages`` are the two halves of the
     fused kernel's ``pair_geometry``), and on one thread the list is in slot order, so the forces are summed in the
     same order. A falling, compacting bed of 120 prolate ellipsoids (A = 3, box filter, many pairs culled) or of
-    B = 3 superballs, 1,500 steps with rebuilds and growth of the list: the states and the persistent per-pair
+    B = 3 superballs, 1,500 steps with rebuilds and growth of the list (and the ellipsoids with the float64 solve,
+    1,000 steps, into the first contacts): the states and the persistent per-pair
     arrays must be equal bit for bit on the CPU; on CUDA the float atomics sum in run-dependent order, so the
     positions within the growth of float32 round-off over 1,500 steps (1e-5 m, 1e-3 of a particle size, as
     ``test_fused_contact_kernel_equals_two_kernel_path``). The stage is not used where it cannot help or be
@@ -240,14 +243,14 @@ def test_compacted_contact_stage_equals_fused(device, bed):
     out = {}
     for compact in (True, False):
         model, st = _elongated_bed(device) if bed == "elongated" else _pack(device)
-        solver = Solver(model, 2.0e-5, check_interval=100, compact=compact)
+        solver = Solver(model, 2.0e-5, check_interval=100, compact=compact, precision=precision)
         assert solver.compact == compact
-        solver.simulate(st, 1500)
+        solver.simulate(st, steps)
         n = int(solver.pairs.pair_count.numpy()[0])
         flags = solver.contact_geometry(st).flags_numpy()[:n]
         out[compact] = (st, solver, n, int(np.count_nonzero(flags & FLAG_CULLED)))
     (st1, s1, n1, culled), (st2, s2, n2, _) = out[True], out[False]
-    assert n1 == n2 and np.count_nonzero(s1.contacts.status.numpy()[:n1] == 1) >= 10
+    assert n1 == n2 and np.count_nonzero(s1.contacts.status.numpy()[:n1] == 1) >= (10 if steps > 1000 else 1)
     if bed == "elongated":
         assert culled > 0  # the prefilter had pairs to cull
     for name in ("x", "q", "v", "w"):
