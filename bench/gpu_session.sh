@@ -5,6 +5,7 @@
 #   core   : when device time is short: the tests of this session's changes and the CPU/CUDA agreement, then "all"
 #   all    : the throughput study in one call (1e4, 23,000 fused and two-kernel, 1e5, 1e6 with the host snapshot),
 #            with kernel profiles of the small cases
+#   core7  : when device time is short: this session's tests on CUDA, then "cull"
 #   cull   : the separating-axis cull and the compacted stage, on and off on the same settled 1e6 A3-B2 and A1-B5
 #            beds (profiled), then 1e6 A1-B2
 #   extra  : N = 1e7, the float64 narrow phase at 1e5, the conservative option at 1e5, short-column cases timed
@@ -49,6 +50,19 @@ case "$1" in
     echo "pytest exit $?" | tee -a "$OUT/pytest_cuda_core.log"
     tail -4 "$OUT/pytest_cuda_core.log"
     BUDGET=$(( t_end - $(date +%s) )) OUT="$OUT" bash "$0" all
+    exit 0
+    ;;
+  core7)
+    # session 7, device time short: the tests of this session's changes on CUDA (within TEST_TIMEOUT seconds, JOBS
+    # processes), then "cull" in what is left of BUDGET seconds
+    t_end=$(( $(date +%s) + ${BUDGET:-540} ))
+    timeout ${TEST_TIMEOUT:-150} python3 -m pytest -n ${JOBS:-12} --dist load -q -rfEs --tb=short -p no:cacheprovider \
+      --device cuda tests/test_solver_events.py tests/test_broadphase.py tests/test_determinism.py tests/test_walls.py \
+      "tests/test_narrowphase.py::test_separating_axis_cull" "tests/test_narrowphase.py::test_octahedral_warm_start_encoding" \
+      "tests/test_narrowphase.py::test_sphere_limit_exact" > "$OUT/pytest_cuda_core7.log" 2>&1
+    echo "pytest exit $?" | tee -a "$OUT/pytest_cuda_core7.log"
+    tail -4 "$OUT/pytest_cuda_core7.log"
+    BUDGET=$(( t_end - $(date +%s) )) OUT="$OUT" bash "$0" cull
     exit 0
     ;;
   tests)
@@ -105,7 +119,8 @@ case "$1" in
     end=$(( $(date +%s) + ${BUDGET:-540} ))
     L="$OUT/bench_cull.log"
     : > "$L"
-    for args in "--n 1000000 --shapes A3-B2 A1-B5 --steps 200 --settle-steps 15000 --compare nocompact neither --profile 50 --baseline .gpu/example_dem.py" \
+    for args in "--n 1000000 --shapes A3-B2 --steps 200 --settle-steps 15000 --compare nocompact neither --profile 50 --baseline .gpu/example_dem.py" \
+                "--n 1000000 --shapes A1-B5 --steps 200 --settle-steps 15000 --compare nocompact neither --profile 50" \
                 "--n 1000000 --shapes A1-B2 --steps 200 --settle-steps 6000"; do
       left=$(( end - $(date +%s) ))
       [ $left -le 10 ] && { echo "out of time before: $args" | tee -a "$L"; break; }
