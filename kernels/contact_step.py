@@ -1,15 +1,23 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Fused particle-particle contact stage: the narrow phase and the contact law of a pair in one thread.
+"""Particle-particle contact stage: the narrow phase and the contact law of a pair in one thread.
 
 The two-kernel path (``narrowphase.py`` then ``contact_force.pair_forces``) stores every pair's normal, both
 contact points, curvature radii and iteration counts, and reads them back in the next launch. The step itself
-needs them only in registers, so the solver's default path runs this kernel instead: one launch per step less,
-about 44 bytes per pair-list slot less memory (normal, both points, curvature radii, packed flags; the
-elastic energy is stored instead of the radii), and less memory traffic.
-Both paths call the same device functions (``make_pair_geometry`` and ``slot_contact_law``), so they give the
-same forces; the full geometry stays available on demand (``Solver.contact_geometry``) and for the tests.
+needs them only in registers, so the solver runs them fused instead: one launch per step less, about 44 bytes
+per pair-list slot less memory (normal, both points, curvature radii, packed flags; the elastic energy is stored
+instead of the radii), and less memory traffic. Two forms:
 
-Per slot this kernel writes ``status``, ``overlap``, ``normal_force``, ``elastic`` (the contact's elastic energy,
+* ``make_contact_kernel``: one fused kernel over every slot (``Solver(compact=False)``, the closed-form spheres
+  and deterministic mode);
+* ``make_compacted_contact_kernels`` (the solver's default): the same work in two launches, a cheap prefilter of
+  every slot that lists the pairs needing the solves, then the solves and contact law of the listed pairs, so
+  that the solves run in warps of pairs that need them.
+
+All paths call the same device functions (``make_pair_geometry`` or its two halves ``make_pair_stages``, and
+``slot_contact_law``), so they give the same forces; the full geometry stays available on demand
+(``Solver.contact_geometry``) and for the tests.
+
+Per slot the stage writes ``status``, ``overlap``, ``normal_force``, ``elastic`` (the contact's elastic energy,
 for the energy ledger) and the persistent warm starts and tangential history.
 """
 

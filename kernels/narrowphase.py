@@ -554,9 +554,11 @@ def make_pair_geometry(
     spheres: bool = False,
 ):
     """Device function ``pair_geometry(p, ...)`` for one exponent class and precision: the contact geometry of
-    pair-list slot ``p`` (bounding-sphere and box filters, both deepest-point solves, normal, overlap, curvature
-    radii), updating the slot's warm start and the failure/fallback counters. Shared by the narrow-phase kernel
-    (which stores every output) and the fused contact kernel (``contact_step.py``, which uses them at once).
+    pair-list slot ``p`` (bounding-sphere and box filters, the separating-axis cull, both deepest-point solves,
+    normal, overlap, curvature radii), updating the slot's warm start and the failure/fallback counters. Shared by
+    the narrow-phase kernel (which stores every output) and the fused contact kernel (``contact_step.py``, which
+    uses them at once). It is the prefilter (filters and cull) followed by the solve, the two halves that
+    ``make_pair_stages`` returns for the compacted contact stage.
 
     With ``spheres`` (every particle a sphere: ``a = b = c``, ``m = n = 2``; ``Model.all_spheres``) the geometry
     is the closed form the deepest-point method converges to for two spheres: ``n = (x_B - x_A)/|x_B - x_A|``,
@@ -564,9 +566,9 @@ def make_pair_geometry(
     iterations; the warm starts are neither read nor written.
 
     Returns ``(status, normal, overlap, point_a, point_b, radii, info)`` in float32: ``status`` 1 if touching;
-    ``overlap`` the overlap if touching, else ``min(delta, 0)``, or 0 for pairs rejected by the filters or by the
-    first solve (A's deepest point outside B: B's solve is skipped), whose other outputs are then zero; ``info``
-    the packed flags and iterations (see ``INFO_ITER_SHIFT``)."""
+    ``overlap`` the overlap if touching, else ``min(delta, 0)``, or 0 for pairs rejected by the filters, culled or
+    rejected by the first solve (A's deepest point outside B: B's solve is skipped), whose other outputs are then
+    zero; ``info`` the packed flags (``FLAG_CULLED`` for a culled pair) and iterations (see ``INFO_ITER_SHIFT``)."""
     settings = settings or NarrowphaseSettings()
     SPHERES = bool(spheres)
     key = (exponents, settings, precision, SPHERES)

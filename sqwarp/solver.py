@@ -280,18 +280,20 @@ class Solver:
         self.geometry_mode = "common_normal" if settings.common_normal else "deepest_point"
         """The particle-particle contact geometry, ``"deepest_point"`` or ``"common_normal"``."""
         spheres = self.closed_form_spheres
-        self._narrow = make_narrowphase_kernel(self.model.exponent_class, settings, self.precision, spheres)
-        if self.fused:
-            self._contact_kernel = make_contact_kernel(
-                self.model.exponent_class, settings, self.precision, self.deterministic, spheres
-            )
+        cls = self.model.exponent_class
+        self._narrow = make_narrowphase_kernel(cls, settings, self.precision, spheres)
         if compact is not None:
             self._compact_asked = bool(compact)
         self.compact = self._compact_asked and self.fused and not spheres and not self.deterministic
         """Whether the compacted contact stage is in use (asked for, fused, iterative geometry, not
         deterministic)."""
-        cls = self.model.exponent_class
+        # only the kernels this configuration launches are made (each one made joins its module's next build)
         self._compact_kernels = make_compacted_contact_kernels(cls, settings, self.precision) if self.compact else None
+        self._contact_kernel = (
+            make_contact_kernel(cls, settings, self.precision, self.deterministic, spheres)
+            if self.fused and not self.compact
+            else None
+        )
         self._graph = None
 
     def set_wall_active(self, index: int, active: bool) -> None:

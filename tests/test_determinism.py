@@ -67,13 +67,16 @@ def test_deterministic_variant_is_per_solver(device):
     """The deterministic kernels are variants of their own: a deterministic solver computes the same dynamics
     (on the CPU, where both sum in the same serial order, bit for bit; on CUDA within the float32 round-off growth
     bound of ``test_overflow_rollback_reproduces_large_capacity_run``, 1e-5 m), and a solver created after it is
-    not switched to the slow mode: its contact kernel is the ordinary one."""
+    not switched to the slow mode: its contact kernel is the ordinary one (the compacted stage's, which the
+    deterministic solver does not use, as its list order varies on the GPU)."""
     if device == "cpu" and not _cpu_backend():
         pytest.skip("no CPU compiler in this Warp build")
     a = _bed(device, deterministic=True)
     b = _bed(device)
-    assert a[2]._contact_kernel is not b[2]._contact_kernel
-    assert b[2]._contact_kernel.module.options.get("deterministic") != wp.DeterministicMode.RUN_TO_RUN
+    assert not a[2].compact
+    kb = b[2]._compact_kernels[1] if b[2].compact else b[2]._contact_kernel
+    assert a[2]._contact_kernel is not kb
+    assert kb.module.options.get("deterministic") != wp.DeterministicMode.RUN_TO_RUN
     assert a[2]._contact_kernel.module.options.get("deterministic") == wp.DeterministicMode.RUN_TO_RUN
     if device == "cpu":
         assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
