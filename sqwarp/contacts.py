@@ -109,9 +109,9 @@ class PairList:
     @property
     def scratch(self) -> wp.array:
         """An int32 buffer of shape (capacity,) the caller may overwrite between one :meth:`build` and the next,
-        e.g. to carry per-pair data over through :func:`gather_pair_data` (``ContactData.carry_over`` does): the
-        previous list's rows it holds during a build are not needed once the build's remap is done. Replaced by
-        :meth:`grow`."""
+        e.g. to carry per-pair data over through :func:`gather_pair_data` (``ContactData.carry_over`` does) and
+        then to hold a step's list of active pairs (the compacted contact stage does): the previous list's rows it
+        holds during a build are not needed once the build's remap is done. Replaced by :meth:`grow`."""
         return self._old_pair_j
 
     # -- device work (launch only, capturable) -------------------------------------------------------------
