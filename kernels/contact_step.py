@@ -35,24 +35,20 @@ from sqwarp.kernels.narrowphase import (
 _KERNELS: dict = {}
 
 
-def make_contact_kernel(
-    exponents: tuple[float, float] | None,
-    settings: NarrowphaseSettings | None = None,
-    precision: str = "float32",
-    deterministic: bool = False,
-    spheres: bool = False,
-):
-    """Fused narrow-phase + contact-law kernel for one exponent class and narrow-phase precision, in Warp's
-    deterministic mode if asked, with the closed-form sphere geometry for all-sphere models if ``spheres``
-    (``make_pair_geometry``; cached)."""
-    settings = settings or NarrowphaseSettings()
-    key = (exponents, settings, precision, deterministic, bool(spheres))
-    if key in _KERNELS:
-        return _KERNELS[key]
-    geometry = make_pair_geometry(exponents, settings, precision, spheres)
+_SLOT_STEPS: dict = {}
 
-    @wp.kernel(enable_backward=False, **deterministic_options(deterministic))
-    def contact_step(
+
+def _make_slot_step(geometry):
+    """Device function ``slot_step(p, <the fused kernel's arguments>)``: the geometry of pair-list slot ``p`` by
+    ``geometry`` (``make_pair_geometry``'s function, or the ``solve`` half of ``make_pair_stages`` for a slot the
+    prefilter passed), its status and overlap stored, then the contact law. What the fused kernel does for every
+    slot and the compacted stage's active kernel for each listed one (cached per geometry function)."""
+    if id(geometry) in _SLOT_STEPS:
+        return _SLOT_STEPS[id(geometry)][1]
+
+    @wp.func
+    def slot_step(
+        p: int,
         pair_i: wp.array(dtype=wp.int32),
         pair_j: wp.array(dtype=wp.int32),
         pair_count: wp.array(dtype=wp.int32),
@@ -83,9 +79,6 @@ def make_contact_kernel(
         dissipated: wp.array(dtype=wp.float64),
         stats: wp.array(dtype=wp.int32),
     ):
-        p = wp.tid()
-        if p >= wp.min(pair_count[0], pair_i.shape[0]):
-            return
         st, n, ov, pa, pb, rr, inf = geometry(
             p,
             pair_i,
@@ -129,6 +122,94 @@ def make_contact_kernel(
             elastic,
         )
 
+    # the geometry function is kept with its slot step, so its id is not reused while the cache holds it
+    _SLOT_STEPS[id(geometry)] = (geometry, slot_step)
+    return slot_step
+
+
+def make_contact_kernel(
+    exponents: tuple[float, float] | None,
+    settings: NarrowphaseSettings | None = None,
+    precision: str = "float32",
+    deterministic: bool = False,
+    spheres: bool = False,
+):
+    """Fused narrow-phase + contact-law kernel for one exponent class and narrow-phase precision, in Warp's
+    deterministic mode if asked, with the closed-form sphere geometry for all-sphere models if ``spheres``
+    (``make_pair_geometry``; cached)."""
+    settings = settings or NarrowphaseSettings()
+    key = (exponents, settings, precision, deterministic, bool(spheres))
+    if key in _KERNELS:
+        return _KERNELS[key]
+    slot_step = _make_slot_step(make_pair_geometry(exponents, settings, precision, spheres))
+
+    @wp.kernel(enable_backward=False, **deterministic_options(deterministic))
+    def contact_step(
+        pair_i: wp.array(dtype=wp.int32),
+        pair_j: wp.array(dtype=wp.int32),
+        pair_count: wp.array(dtype=wp.int32),
+        x: wp.array(dtype=wp.vec3),
+        q: wp.array(dtype=wp.quat),
+        v: wp.array(dtype=wp.vec3),
+        w: wp.array(dtype=wp.vec3),
+        semi_axes: wp.array(dtype=wp.vec3),
+        exponents_: wp.array(dtype=wp.vec2),
+        bounding_radius: wp.array(dtype=float),
+        equivalent_radius: wp.array(dtype=float),
+        mass: wp.array(dtype=float),
+        law: ContactLaw,
+        dt: float,
+        warm_a: wp.array(dtype=wp.vec2),
+        warm_b: wp.array(dtype=wp.vec2),
+        warm_flag: wp.array(dtype=wp.int8),
+        hist_xi: wp.array(dtype=wp.vec3),
+        hist_es: wp.array(dtype=float),
+        hist_rs: wp.array(dtype=float),
+        # outputs
+        status: wp.array(dtype=wp.int8),
+        overlap: wp.array(dtype=float),
+        normal_force: wp.array(dtype=float),
+        elastic: wp.array(dtype=float),
+        f: wp.array(dtype=wp.vec3),
+        torque: wp.array(dtype=wp.vec3),
+        dissipated: wp.array(dtype=wp.float64),
+        stats: wp.array(dtype=wp.int32),
+    ):
+        p = wp.tid()
+        if p >= wp.min(pair_count[0], pair_i.shape[0]):
+            return
+        slot_step(
+            p,
+            pair_i,
+            pair_j,
+            pair_count,
+            x,
+            q,
+            v,
+            w,
+            semi_axes,
+            exponents_,
+            bounding_radius,
+            equivalent_radius,
+            mass,
+            law,
+            dt,
+            warm_a,
+            warm_b,
+            warm_flag,
+            hist_xi,
+            hist_es,
+            hist_rs,
+            status,
+            overlap,
+            normal_force,
+            elastic,
+            f,
+            torque,
+            dissipated,
+            stats,
+        )
+
     _KERNELS[key] = contact_step
     return contact_step
 
@@ -155,6 +236,7 @@ def make_compacted_contact_kernels(
     if key in _COMPACTED:
         return _COMPACTED[key]
     prefilter, solve = make_pair_stages(exponents, settings, precision)
+    slot_step = _make_slot_step(solve)
 
     @wp.kernel(enable_backward=False)
     def contact_classify(
@@ -233,6 +315,7 @@ def make_compacted_contact_kernels(
         active_count: wp.array(dtype=wp.int32),
         pair_i: wp.array(dtype=wp.int32),
         pair_j: wp.array(dtype=wp.int32),
+        pair_count: wp.array(dtype=wp.int32),
         x: wp.array(dtype=wp.vec3),
         q: wp.array(dtype=wp.quat),
         v: wp.array(dtype=wp.vec3),
@@ -263,48 +346,36 @@ def make_compacted_contact_kernels(
         k = wp.tid()
         if k >= active_count[0]:
             return
-        p = active[k]
-        st, n, ov, pa, pb, rr, inf = solve(
-            p,
+        slot_step(
+            active[k],
             pair_i,
             pair_j,
+            pair_count,
             x,
             q,
+            v,
+            w,
             semi_axes,
             exponents_,
             bounding_radius,
             equivalent_radius,
+            mass,
+            law,
+            dt,
             warm_a,
             warm_b,
             warm_flag,
-            stats,
-        )
-        status[p] = wp.int8(st)
-        overlap[p] = ov
-        slot_contact_law(
-            p,
-            st,
-            n,
-            ov,
-            0.5 * (pa + pb),
-            rr,
-            pair_i,
-            pair_j,
-            x,
-            v,
-            w,
-            mass,
-            equivalent_radius,
-            law,
-            dt,
             hist_xi,
             hist_es,
             hist_rs,
+            status,
+            overlap,
+            normal_force,
+            elastic,
             f,
             torque,
             dissipated,
-            normal_force,
-            elastic,
+            stats,
         )
 
     _COMPACTED[key] = (contact_classify, contact_active)
@@ -357,83 +428,51 @@ def launch_compacted_contact_step(
         ],
         device=model.device,
     )
+    inputs, outputs = _slot_arrays(model, state, pairs, contacts, law, dt)
     wp.launch(
-        active_kernel,
-        dim=pairs.capacity,
-        inputs=[
-            active,
-            active_count,
-            pairs.pair_i,
-            pairs.pair_j,
-            state.x,
-            state.q,
-            state.v,
-            state.w,
-            model.semi_axes,
-            model.exponents,
-            model.bounding_radius,
-            model.equivalent_radius,
-            model.mass,
-            law,
-            float(dt),
-            contacts.warm_a,
-            contacts.warm_b,
-            contacts.warm_flag,
-            contacts.hist_xi,
-            contacts.hist_es,
-            contacts.hist_rs,
-        ],
-        outputs=[
-            contacts.status,
-            contacts.overlap,
-            contacts.normal_force,
-            contacts.elastic,
-            state.f,
-            state.t,
-            state.dissipated,
-            contacts.stats,
-        ],
-        device=model.device,
+        active_kernel, dim=pairs.capacity, inputs=[active, active_count] + inputs, outputs=outputs, device=model.device
     )
+
+
+def _slot_arrays(model, state, pairs, contacts, law: ContactLaw, dt: float) -> tuple[list, list]:
+    """The (inputs, outputs) of ``slot_step``, in its order: what the fused kernel and the active kernel take."""
+    inputs = [
+        pairs.pair_i,
+        pairs.pair_j,
+        pairs.pair_count,
+        state.x,
+        state.q,
+        state.v,
+        state.w,
+        model.semi_axes,
+        model.exponents,
+        model.bounding_radius,
+        model.equivalent_radius,
+        model.mass,
+        law,
+        float(dt),
+        contacts.warm_a,
+        contacts.warm_b,
+        contacts.warm_flag,
+        contacts.hist_xi,
+        contacts.hist_es,
+        contacts.hist_rs,
+    ]
+    outputs = [
+        contacts.status,
+        contacts.overlap,
+        contacts.normal_force,
+        contacts.elastic,
+        state.f,
+        state.t,
+        state.dissipated,
+        contacts.stats,
+    ]
+    return inputs, outputs
 
 
 def launch_contact_step(kernel, model, state, pairs, contacts, law: ContactLaw, dt: float) -> None:
     """Narrow phase and contact law of every slot of ``pairs`` in one launch, adding forces and torques to
     ``state.f``/``state.t``. No allocation, no host synchronisation (capturable)."""
-    wp.launch(
-        kernel,
-        dim=pairs.capacity,
-        inputs=[
-            pairs.pair_i,
-            pairs.pair_j,
-            pairs.pair_count,
-            state.x,
-            state.q,
-            state.v,
-            state.w,
-            model.semi_axes,
-            model.exponents,
-            model.bounding_radius,
-            model.equivalent_radius,
-            model.mass,
-            law,
-            float(dt),
-            contacts.warm_a,
-            contacts.warm_b,
-            contacts.warm_flag,
-            contacts.hist_xi,
-            contacts.hist_es,
-            contacts.hist_rs,
-        ],
-        outputs=[
-            contacts.status,
-            contacts.overlap,
-            contacts.normal_force,
-            contacts.elastic,
-            state.f,
-            state.t,
-            state.dissipated,
-            contacts.stats,
-        ],
-        device=model.device,
-    )
+    inputs, outputs = _slot_arrays(model, state, pairs, contacts, law, dt)
+    wp.launch(kernel, dim=pairs.capacity, inputs=inputs, outputs=outputs, device=model.device)
