@@ -26,6 +26,7 @@ from sqwarp.kernels.contact_force import ContactLaw, slot_contact_law
 from sqwarp.kernels.integrate import deterministic_options
 from sqwarp.kernels.narrowphase import (
     PREFILTER_PENDING,
+    STATUS_DEFERRED,
     STATUS_NONE,
     NarrowphaseSettings,
     make_pair_geometry,
@@ -39,10 +40,11 @@ _SLOT_STEPS: dict = {}
 
 
 def _make_slot_step(geometry):
-    """Device function ``slot_step(p, <the fused kernel's arguments>)``: the geometry of pair-list slot ``p`` by
-    ``geometry`` (``make_pair_geometry``'s function, or the ``solve`` half of ``make_pair_stages`` for a slot the
-    prefilter passed), its status and overlap stored, then the contact law. What the fused kernel does for every
-    slot and the compacted stage's active kernel for each listed one (cached per geometry function)."""
+    """Device function ``slot_step(p, <the fused kernel's arguments>) -> int``: the geometry of pair-list slot
+    ``p`` by ``geometry`` (``make_pair_geometry``'s function, or the ``solve`` or ``solve_direct`` half of
+    ``make_pair_stages`` for a slot the prefilter passed), its status and overlap stored, then the contact law;
+    returns 1, or 0 without writing anything where ``solve_direct`` deferred the slot. What the fused kernel does
+    for every slot and the compacted stage's active kernel for each listed one (cached per geometry function)."""
     if id(geometry) in _SLOT_STEPS:
         return _SLOT_STEPS[id(geometry)][1]
 
@@ -94,6 +96,9 @@ def _make_slot_step(geometry):
             warm_flag,
             stats,
         )
+        if st == STATUS_DEFERRED:
+            # the direct solve failed (``solve_direct``): nothing is written, the fallback pass runs the slot
+            return 0
         status[p] = wp.int8(st)
         overlap[p] = ov
         slot_contact_law(
@@ -121,6 +126,7 @@ def _make_slot_step(geometry):
             normal_force,
             elastic,
         )
+        return 1
 
     # the geometry function is kept with its slot step, so its id is not reused while the cache holds it
     _SLOT_STEPS[id(geometry)] = (geometry, slot_step)
@@ -215,28 +221,161 @@ def make_contact_kernel(
 
 
 _COMPACTED: dict = {}
+_ACTIVE: dict = {}
+
+# The active kernels' launch options on CUDA. In float32 the direct-solve kernel needs 164-198 registers per thread
+# (ptxas, sm_90; bench/cuda_codegen.py), so a 256-thread block fits once in an SM's 64 K registers (8 warps) and a
+# 128-thread block three times (12 warps): more warps to hide the latency of the gathers and of the Newton
+# iterations' dependent arithmetic. No shared memory or barriers, so nothing else depends on the block size.
+ACTIVE_BLOCK_DIM = 128
+
+
+def _make_active_kernel(slot_step, mode: str, block_dim: int, max_registers: int | None):
+    """Kernel over the compacted stage's list of active slots (cached). ``mode``: ``"all"`` runs ``slot_step``
+    (the solves with the fallback) on every listed slot; ``"direct"`` runs ``slot_step`` built on
+    ``solve_direct`` and marks each slot it defers as ``-1 - p`` in the list; ``"fallback"`` runs ``slot_step``
+    (with the fallback) on the marked slots only. ``block_dim`` and ``max_registers`` (CUDA ``__maxnreg__``; None:
+    the compiler's choice) are compile options of the kernel's own module, so tuning them recompiles only it."""
+    key = (id(slot_step), mode, int(block_dim), max_registers)
+    if key in _ACTIVE:
+        return _ACTIVE[key][1]
+    DIRECT = mode == "direct"
+    FALLBACK = mode == "fallback"
+    opts = {"module": "unique", "module_options": {"block_dim": int(block_dim)}}
+    if max_registers is not None:
+        opts["cuda_max_registers"] = int(max_registers)
+
+    @wp.kernel(enable_backward=False, **opts)
+    def contact_active(
+        active: wp.array(dtype=wp.int32),
+        active_count: wp.array(dtype=wp.int32),
+        pair_i: wp.array(dtype=wp.int32),
+        pair_j: wp.array(dtype=wp.int32),
+        pair_count: wp.array(dtype=wp.int32),
+        x: wp.array(dtype=wp.vec3),
+        q: wp.array(dtype=wp.quat),
+        v: wp.array(dtype=wp.vec3),
+        w: wp.array(dtype=wp.vec3),
+        semi_axes: wp.array(dtype=wp.vec3),
+        exponents_: wp.array(dtype=wp.vec2),
+        bounding_radius: wp.array(dtype=float),
+        equivalent_radius: wp.array(dtype=float),
+        mass: wp.array(dtype=float),
+        law: ContactLaw,
+        dt: float,
+        warm_a: wp.array(dtype=wp.vec2),
+        warm_b: wp.array(dtype=wp.vec2),
+        warm_flag: wp.array(dtype=wp.int8),
+        hist_xi: wp.array(dtype=wp.vec3),
+        hist_es: wp.array(dtype=float),
+        hist_rs: wp.array(dtype=float),
+        # outputs
+        status: wp.array(dtype=wp.int8),
+        overlap: wp.array(dtype=float),
+        normal_force: wp.array(dtype=float),
+        elastic: wp.array(dtype=float),
+        f: wp.array(dtype=wp.vec3),
+        torque: wp.array(dtype=wp.vec3),
+        dissipated: wp.array(dtype=wp.float64),
+        stats: wp.array(dtype=wp.int32),
+    ):
+        k = wp.tid()
+        if k >= active_count[0]:
+            return
+        p = active[k]
+        if wp.static(FALLBACK):
+            if p >= 0:
+                return
+            p = -1 - p
+        done = slot_step(
+            p,
+            pair_i,
+            pair_j,
+            pair_count,
+            x,
+            q,
+            v,
+            w,
+            semi_axes,
+            exponents_,
+            bounding_radius,
+            equivalent_radius,
+            mass,
+            law,
+            dt,
+            warm_a,
+            warm_b,
+            warm_flag,
+            hist_xi,
+            hist_es,
+            hist_rs,
+            status,
+            overlap,
+            normal_force,
+            elastic,
+            f,
+            torque,
+            dissipated,
+            stats,
+        )
+        if wp.static(DIRECT):
+            if done == 0:
+                active[k] = -1 - p
+
+    # the slot step is kept with its kernel, so its id is not reused while the cache holds it
+    _ACTIVE[key] = (slot_step, contact_active)
+    return contact_active
 
 
 def make_compacted_contact_kernels(
     exponents: tuple[float, float] | None,
     settings: NarrowphaseSettings | None = None,
     precision: str = "float32",
+    defer_fallback: bool = True,
+    block_dim: int = ACTIVE_BLOCK_DIM,
+    max_registers: int | None = None,
 ):
-    """The fused stage split in two launches for the GPU (``launch_compacted_contact_step``; cached):
-    ``classify`` runs the cheap prefilter of every slot (bounding-sphere and box filters, separating-axis cull;
-    ``make_pair_stages``), settles the slots it rejects (status 0, history cleared, as the fused kernel does) and
-    appends the others to a list of active slots; ``active`` runs the solves and the contact law of the listed
-    slots only. In the fused kernel a warp of 32 slots takes as long as its slowest slot, and nearly every warp
-    holds a touching pair (two solves and the contact law) among slots that were rejected or culled at once; here
-    the solves run in warps of active slots only. On one thread (CPU) the list is in slot order, so the forces
-    are summed in the fused kernel's order: the results are bitwise equal. On the GPU the list order depends on
-    the atomic appends, so it is not used in deterministic mode (``Solver``)."""
+    """The fused stage split into launches for the GPU (``launch_compacted_contact_step``; cached). Returns
+    ``(classify, active, fallback)``:
+
+    * ``classify`` runs the cheap prefilter of every slot (bounding-sphere and box filters, separating-axis cull;
+      ``make_pair_stages``), settles the slots it rejects (status 0, history cleared, as the fused kernel does)
+      and appends the others to a list of active slots;
+    * ``active`` runs the solves and the contact law of the listed slots only. With ``defer_fallback`` (the
+      default) it runs the direct solves only (``solve_direct``) and marks the slots whose direct solve failed;
+    * ``fallback`` (None without ``defer_fallback``) then runs those, with the homotopy fallback.
+
+    In the fused kernel a warp of 32 slots takes as long as its slowest slot, and nearly every warp holds a
+    touching pair (two solves and the contact law) among slots that were rejected or culled at once; here the
+    solves run in warps of active slots only, and without the fallback's second solver inline the active kernel
+    needs about two thirds of the registers (``make_pair_stages``). On one thread (CPU) the list is in slot
+    order, so without deferred slots the forces are summed in the fused kernel's order and the results are
+    bitwise equal; a deferred slot's forces are added after the others'. On the GPU the list order depends on
+    the atomic appends, so the stage is not used in deterministic mode (``Solver``). ``block_dim`` and
+    ``max_registers``: CUDA launch options of the two active kernels (``_make_active_kernel``)."""
     settings = settings or NarrowphaseSettings()
-    key = (exponents, settings, precision)
+    key = (exponents, settings, precision, bool(defer_fallback), int(block_dim), max_registers)
     if key in _COMPACTED:
         return _COMPACTED[key]
-    prefilter, solve = make_pair_stages(exponents, settings, precision)
-    slot_step = _make_slot_step(solve)
+    prefilter, solve, solve_direct = make_pair_stages(exponents, settings, precision)
+    classify = _make_classify_kernel(prefilter)
+    if defer_fallback:
+        active = _make_active_kernel(_make_slot_step(solve_direct), "direct", block_dim, max_registers)
+        fallback = _make_active_kernel(_make_slot_step(solve), "fallback", block_dim, max_registers)
+    else:
+        active = _make_active_kernel(_make_slot_step(solve), "all", block_dim, max_registers)
+        fallback = None
+    _COMPACTED[key] = (classify, active, fallback)
+    return _COMPACTED[key]
+
+
+_CLASSIFY: dict = {}
+
+
+def _make_classify_kernel(prefilter):
+    """The compacted stage's prefilter kernel (``make_compacted_contact_kernels``; cached per prefilter)."""
+    if id(prefilter) in _CLASSIFY:
+        return _CLASSIFY[id(prefilter)][1]
 
     @wp.kernel(enable_backward=False)
     def contact_classify(
@@ -309,77 +448,8 @@ def make_compacted_contact_kernels(
             elastic,
         )
 
-    @wp.kernel(enable_backward=False)
-    def contact_active(
-        active: wp.array(dtype=wp.int32),
-        active_count: wp.array(dtype=wp.int32),
-        pair_i: wp.array(dtype=wp.int32),
-        pair_j: wp.array(dtype=wp.int32),
-        pair_count: wp.array(dtype=wp.int32),
-        x: wp.array(dtype=wp.vec3),
-        q: wp.array(dtype=wp.quat),
-        v: wp.array(dtype=wp.vec3),
-        w: wp.array(dtype=wp.vec3),
-        semi_axes: wp.array(dtype=wp.vec3),
-        exponents_: wp.array(dtype=wp.vec2),
-        bounding_radius: wp.array(dtype=float),
-        equivalent_radius: wp.array(dtype=float),
-        mass: wp.array(dtype=float),
-        law: ContactLaw,
-        dt: float,
-        warm_a: wp.array(dtype=wp.vec2),
-        warm_b: wp.array(dtype=wp.vec2),
-        warm_flag: wp.array(dtype=wp.int8),
-        hist_xi: wp.array(dtype=wp.vec3),
-        hist_es: wp.array(dtype=float),
-        hist_rs: wp.array(dtype=float),
-        # outputs
-        status: wp.array(dtype=wp.int8),
-        overlap: wp.array(dtype=float),
-        normal_force: wp.array(dtype=float),
-        elastic: wp.array(dtype=float),
-        f: wp.array(dtype=wp.vec3),
-        torque: wp.array(dtype=wp.vec3),
-        dissipated: wp.array(dtype=wp.float64),
-        stats: wp.array(dtype=wp.int32),
-    ):
-        k = wp.tid()
-        if k >= active_count[0]:
-            return
-        slot_step(
-            active[k],
-            pair_i,
-            pair_j,
-            pair_count,
-            x,
-            q,
-            v,
-            w,
-            semi_axes,
-            exponents_,
-            bounding_radius,
-            equivalent_radius,
-            mass,
-            law,
-            dt,
-            warm_a,
-            warm_b,
-            warm_flag,
-            hist_xi,
-            hist_es,
-            hist_rs,
-            status,
-            overlap,
-            normal_force,
-            elastic,
-            f,
-            torque,
-            dissipated,
-            stats,
-        )
-
-    _COMPACTED[key] = (contact_classify, contact_active)
-    return contact_classify, contact_active
+    _CLASSIFY[id(prefilter)] = (prefilter, contact_classify)
+    return contact_classify
 
 
 def launch_compacted_contact_step(
@@ -387,8 +457,9 @@ def launch_compacted_contact_step(
 ) -> None:
     """The compacted contact stage (``make_compacted_contact_kernels``): the active-slot list lives in
     ``pairs.scratch`` (free after the step's rebuild, if any, has carried its data over), its length in
-    ``active_count`` (int32, (1,), zeroed here). No allocation, no host synchronisation (capturable)."""
-    classify, active_kernel = kernels
+    ``active_count`` (int32, (1,), zeroed here). The active kernels run over the whole capacity and return at once
+    past the list's length (read on the device). No allocation, no host synchronisation (capturable)."""
+    classify, active_kernel, fallback_kernel = kernels
     active = pairs.scratch
     active_count.zero_()
     wp.launch(
@@ -429,9 +500,11 @@ def launch_compacted_contact_step(
         device=model.device,
     )
     inputs, outputs = _slot_arrays(model, state, pairs, contacts, law, dt)
-    wp.launch(
-        active_kernel, dim=pairs.capacity, inputs=[active, active_count] + inputs, outputs=outputs, device=model.device
-    )
+    for kernel in (active_kernel, fallback_kernel):
+        if kernel is not None:
+            wp.launch(
+                kernel, dim=pairs.capacity, inputs=[active, active_count] + inputs, outputs=outputs, device=model.device
+            )
 
 
 def _slot_arrays(model, state, pairs, contacts, law: ContactLaw, dt: float) -> tuple[list, list]:

@@ -61,6 +61,9 @@ from sqwarp.kernels.superquadric import Types, precision_types, shape_funcs
 
 STATUS_NONE = 0
 STATUS_CONTACT = 1
+# returned (never stored) by the direct-solve half of the deferred-fallback stage (``make_pair_stages``) for a pair
+# whose direct solve failed: nothing was written, the pair is left to the pass with the fallback
+STATUS_DEFERRED = -1
 # what the prefilter of a pair (``make_pair_stages``) decides
 PREFILTER_PENDING = 0  # the pair needs the solves
 PREFILTER_FILTERED = 1  # the bounding-sphere or box filter rejects it
@@ -331,13 +334,17 @@ def _make_solver(fa, fb):
     return solve
 
 
-def _make_deepest(spec, general, settings: NarrowphaseSettings):
+def _make_deepest(spec, general, settings: NarrowphaseSettings, fallback: bool = True):
+    """Device function ``deepest``: the direct solve from the better start, then (with ``fallback``) the homotopy
+    where it failed. Without ``fallback`` a failed direct solve is returned as such (``converged`` 0, ``fallback``
+    0): the caller defers the pair to a pass that runs it with the fallback (``make_pair_stages``)."""
     T = spec.types
     scalar, vec3, vec2, mat33 = T.scalar, T.vec3, T.vec2, T.mat33
     h = _helpers(T)
     _finite3, _lerp_shape = h.finite3, h.lerp_shape
     solve_spec = _make_solver(spec, spec)
-    solve_gen = _make_solver(general, general)
+    solve_gen = _make_solver(general, general) if fallback else None
+    FALLBACK = bool(fallback)
     MAX_IT = int(settings.max_iter)
     STAGES = int(settings.stages)
     STAGE_IT = int(settings.stage_iter)
@@ -372,30 +379,32 @@ def _make_deepest(spec, general, settings: NarrowphaseSettings):
             y0, abcA, mnA, abcB, mnB, M, t, MAX_IT, wp.static(scalar(TOL)), wp.static(scalar(TOL_STALL))
         )
         fb = int(0)
-        if conv == 0:
-            # homotopy from the volume-equivalent spheres, whose deepest point is on the centre line
-            fb = 1
-            yh = wp.normalize(c) * rA
-            k = int(0)
-            while k < STAGES:  # a dynamic loop: unrolling would inline the solver once per stage
-                # the stage count as a codegen constant: in Warp 1.19, float64(<int closure constant>) inside this loop
-                # retyped the constant, and the comparison with STAGES - 1 below failed to compile
-                s = scalar(k + 1) / wp.static(scalar(STAGES))
-                abcA_k, mnA_k = _lerp_shape(abcA, mnA, rA, s)
-                abcB_k, mnB_k = _lerp_shape(abcB, mnB, rB, s)
-                nit = STAGE_IT
-                if k == STAGES - 1:
-                    nit = MAX_IT
-                yh, ck, itk, fk = solve_gen(
-                    yh, abcA_k, mnA_k, abcB_k, mnB_k, M, t, nit, wp.static(scalar(TOL)), wp.static(scalar(TOL_STALL))
-                )
-                it = it + itk
-                conv = ck
-                k = k + 1
-            fyh = general.gauge(M * yh + t, abcB, mnB)
-            if conv == 1 or fyh < fy:
-                y = yh
-                fy = fyh
+        if wp.static(FALLBACK):
+            if conv == 0:
+                # homotopy from the volume-equivalent spheres, whose deepest point is on the centre line
+                fb = 1
+                yh = wp.normalize(c) * rA
+                k = int(0)
+                while k < STAGES:  # a dynamic loop: unrolling would inline the solver once per stage
+                    # the stage count as a codegen constant: in Warp 1.19, float64(<int closure constant>) inside this
+                    # loop retyped the constant, and the comparison with STAGES - 1 below failed to compile
+                    s = scalar(k + 1) / wp.static(scalar(STAGES))
+                    abcA_k, mnA_k = _lerp_shape(abcA, mnA, rA, s)
+                    abcB_k, mnB_k = _lerp_shape(abcB, mnB, rB, s)
+                    nit = STAGE_IT
+                    if k == STAGES - 1:
+                        nit = MAX_IT
+                    tol_k = wp.static(scalar(TOL))
+                    yh, ck, itk, fk = solve_gen(
+                        yh, abcA_k, mnA_k, abcB_k, mnB_k, M, t, nit, tol_k, wp.static(scalar(TOL_STALL))
+                    )
+                    it = it + itk
+                    conv = ck
+                    k = k + 1
+                fyh = general.gauge(M * yh + t, abcB, mnB)
+                if conv == 1 or fyh < fy:
+                    y = yh
+                    fy = fyh
         if _finite3(y) == 0 or not wp.isfinite(fy):
             y = y0
             fy = spec.gauge(M * y + t, abcB, mnB)
@@ -671,105 +680,123 @@ def make_pair_geometry(
                     return PREFILTER_CULLED
         return PREFILTER_PENDING
 
-    @wp.func
-    def solve(
-        p: int,
-        pair_i: wp.array(dtype=wp.int32),
-        pair_j: wp.array(dtype=wp.int32),
-        x: wp.array(dtype=wp.vec3),
-        q: wp.array(dtype=wp.quat),
-        semi_axes: wp.array(dtype=wp.vec3),
-        exponents_: wp.array(dtype=wp.vec2),
-        bounding_radius: wp.array(dtype=float),
-        equivalent_radius: wp.array(dtype=float),
-        warm_a: wp.array(dtype=wp.vec2),
-        warm_b: wp.array(dtype=wp.vec2),
-        warm_flag: wp.array(dtype=wp.int8),
-        stats: wp.array(dtype=wp.int32),
-    ):
-        """Both deepest-point solves and the geometry of a pair the prefilter passed (see make_pair_geometry)."""
-        zero3 = wp.vec3(0.0)
-        XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t = _setup(
-            p, pair_i, pair_j, x, q, semi_axes, exponents_, equivalent_radius
-        )
-        # warm_flag: WARM_A, WARM_B (converged warm starts), WARM_APART (apart at the last evaluation); the warm
-        # starts are stored as directions (octahedral, 8 bytes): the solve projects its start radially onto the
-        # surface anyway
-        wf = int(warm_flag[p])
-        ya, ca, ita, fa_, fba = deepest(vec3(oct_decode(warm_a[p])), wf & 1, sA, eA, rA, sB, eB, rB, M, t)
-        warm_a[p] = oct_encode(wp.vec3(ya))
-        if fa_ >= scalar(1.0):
-            # A's deepest point lies outside B: the pair is apart whatever B's solve gives (touching needs
-            # N_B(y_A) < 1), so B's solve is skipped (in a dense pack 20-70 % of the filtered pairs are apart, each
-            # costing a solve). warm_b keeps its last solution, still a point of B's surface.
-            warm_flag[p] = wp.int8(ca | (wf & WARM_B) | WARM_APART)
-            if fba > 0:
+    def _make_solve(deepest, DEFER: bool):
+        """``solve``; with ``DEFER`` (the direct solves only, ``deepest`` built without the fallback) a pair whose
+        direct solve fails returns ``STATUS_DEFERRED`` having written nothing, its warm starts included, so that
+        the pass that then runs it with the fallback starts from the same data as the one-pass stage does."""
+
+        @wp.func
+        def solve(
+            p: int,
+            pair_i: wp.array(dtype=wp.int32),
+            pair_j: wp.array(dtype=wp.int32),
+            x: wp.array(dtype=wp.vec3),
+            q: wp.array(dtype=wp.quat),
+            semi_axes: wp.array(dtype=wp.vec3),
+            exponents_: wp.array(dtype=wp.vec2),
+            bounding_radius: wp.array(dtype=float),
+            equivalent_radius: wp.array(dtype=float),
+            warm_a: wp.array(dtype=wp.vec2),
+            warm_b: wp.array(dtype=wp.vec2),
+            warm_flag: wp.array(dtype=wp.int8),
+            stats: wp.array(dtype=wp.int32),
+        ):
+            """Both deepest-point solves and the geometry of a pair the prefilter passed (see make_pair_geometry)."""
+            zero3 = wp.vec3(0.0)
+            XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t = _setup(
+                p, pair_i, pair_j, x, q, semi_axes, exponents_, equivalent_radius
+            )
+            # warm_flag: WARM_A, WARM_B (converged warm starts), WARM_APART (apart at the last evaluation); the warm
+            # starts are stored as directions (octahedral, 8 bytes): the solve projects its start radially onto the
+            # surface anyway
+            wf = int(warm_flag[p])
+            ya, ca, ita, fa_, fba = deepest(vec3(oct_decode(warm_a[p])), wf & 1, sA, eA, rA, sB, eB, rB, M, t)
+            if wp.static(DEFER):
+                if ca == 0:
+                    return STATUS_DEFERRED, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
+            if fa_ >= scalar(1.0):
+                # A's deepest point lies outside B: the pair is apart whatever B's solve gives (touching needs
+                # N_B(y_A) < 1), so B's solve is skipped (in a dense pack 20-70 % of the filtered pairs are apart, each
+                # costing a solve). warm_b keeps its last solution, still a point of B's surface.
+                warm_a[p] = oct_encode(wp.vec3(ya))
+                warm_flag[p] = wp.int8(ca | (wf & WARM_B) | WARM_APART)
+                if fba > 0:
+                    wp.atomic_add(stats, STAT_FALLBACKS, 1)
+                inf0 = (FLAG_FALLBACK * fba) | (ita << INFO_ITER_SHIFT)
+                return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), inf0
+            # B's body frame -> A's body frame
+            M2 = wp.transpose(M)
+            t2 = wp.transpose(RA) * D
+            yb, cb, itb, fb_, fbb = deepest(vec3(oct_decode(warm_b[p])), (wf >> 1) & 1, sB, eB, rB, sA, eA, rA, M2, t2)
+            if wp.static(DEFER):
+                if cb == 0:
+                    return STATUS_DEFERRED, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
+            # A's warm start is stored only now: a deferred pair must find its slot as it was
+            warm_a[p] = oct_encode(wp.vec3(ya))
+            warm_b[p] = oct_encode(wp.vec3(yb))
+            conv = ca * cb
+            NA, gA, HA = spec.gauge_hess(ya, sA, eA)
+            NB, gB, HB = spec.gauge_hess(yb, sB, eB)
+            na = RA * wp.normalize(gA)
+            nb = RB * wp.normalize(gB)
+            n = wp.normalize(na - nb)
+            pa = XA + RA * ya
+            pb = XB + RB * yb
+            delta = wp.dot(pa - pb, n)
+            fl = int(0)
+            if fba + fbb > 0:
+                fl = FLAG_FALLBACK
                 wp.atomic_add(stats, STAT_FALLBACKS, 1)
-            inf0 = (FLAG_FALLBACK * fba) | (ita << INFO_ITER_SHIFT)
-            return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), inf0
-        # B's body frame -> A's body frame
-        M2 = wp.transpose(M)
-        t2 = wp.transpose(RA) * D
-        yb, cb, itb, fb_, fbb = deepest(vec3(oct_decode(warm_b[p])), (wf >> 1) & 1, sB, eB, rB, sA, eA, rA, M2, t2)
-        warm_b[p] = oct_encode(wp.vec3(yb))
-        conv = ca * cb
-        NA, gA, HA = spec.gauge_hess(ya, sA, eA)
-        NB, gB, HB = spec.gauge_hess(yb, sB, eB)
-        na = RA * wp.normalize(gA)
-        nb = RB * wp.normalize(gB)
-        n = wp.normalize(na - nb)
-        pa = XA + RA * ya
-        pb = XB + RB * yb
-        delta = wp.dot(pa - pb, n)
-        fl = int(0)
-        if fba + fbb > 0:
-            fl = FLAG_FALLBACK
-            wp.atomic_add(stats, STAT_FALLBACKS, 1)
-        touching = fa_ < scalar(1.0) and delta > scalar(0.0)
-        apart = WARM_APART
-        if touching:
-            apart = 0
-        warm_flag[p] = wp.int8(ca | (cb << 1) | apart)
-        if wp.static(COMMON):
+            touching = fa_ < scalar(1.0) and delta > scalar(0.0)
+            apart = WARM_APART
             if touching:
-                # start at A's support point in the deepest points' normal: the search then starts at the
-                # separation o(n) along that normal and only goes downhill from it
-                ys = spec.support(wp.transpose(RA) * n, sA, eA)
-                yc, zc, nc, rc, cc = common_normal(ys, sA, eA, sB, eB, rA, rB, RA, RB, D)
-                dc = wp.dot(rc, nc)
-                if dc > scalar(0.0) and _finite3(rc) == 1:
-                    # the common-normal geometry: p_A - p_B = delta n (to the tolerance), so the midpoint
-                    # force's line of action passes through both witness points. An unconverged refinement's
-                    # last iterate is kept too: its separation is no larger than along the deepest points' normal
-                    # (the line search only accepts decreases of o and of the offset), and switching geometries
-                    # between steps would make delta jump.
-                    n = nc
-                    pa = XA + RA * yc
-                    pb = pa - rc
-                    delta = dc
-                    # the curvature radii at the new points
-                    NA, gA, HA = spec.gauge_hess(yc, sA, eA)
-                    NB, gB, HB = spec.gauge_hess(zc, sB, eB)
-                if cc == 0:
-                    fl = fl | FLAG_CN_UNCONVERGED
-                    wp.atomic_add(stats, STAT_CN_UNCONVERGED, 1)
-        if conv == 0 and touching:
-            # a failure matters only where the result is used as a contact; an unconverged solve of a separated
-            # pair is continued from its warm start next step
-            fl = fl | FLAG_FAILED
-            wp.atomic_add(stats, STAT_FAILURES, 1)
-        inf = fl | ((ita + itb) << INFO_ITER_SHIFT)
-        ka = wp.abs(spec.mean_curvature(gA, HA))
-        kb = wp.abs(spec.mean_curvature(gB, HB))
-        tiny = scalar(1.0e-30)
-        rr = wp.vec2(float(scalar(1.0) / wp.max(ka, tiny)), float(scalar(1.0) / wp.max(kb, tiny)))
-        # outputs: rounded to float32 once (identities in float32)
-        st = STATUS_NONE
-        ov = float(wp.min(delta, scalar(0.0)))
-        if touching:
-            st = STATUS_CONTACT
-            ov = float(delta)
-        return st, wp.vec3(n), ov, wp.vec3(pa), wp.vec3(pb), rr, inf
+                apart = 0
+            warm_flag[p] = wp.int8(ca | (cb << 1) | apart)
+            if wp.static(COMMON):
+                if touching:
+                    # start at A's support point in the deepest points' normal: the search then starts at the
+                    # separation o(n) along that normal and only goes downhill from it
+                    ys = spec.support(wp.transpose(RA) * n, sA, eA)
+                    yc, zc, nc, rc, cc = common_normal(ys, sA, eA, sB, eB, rA, rB, RA, RB, D)
+                    dc = wp.dot(rc, nc)
+                    if dc > scalar(0.0) and _finite3(rc) == 1:
+                        # the common-normal geometry: p_A - p_B = delta n (to the tolerance), so the midpoint
+                        # force's line of action passes through both witness points. An unconverged refinement's
+                        # last iterate is kept too: its separation is no larger than along the deepest points' normal
+                        # (the line search only accepts decreases of o and of the offset), and switching geometries
+                        # between steps would make delta jump.
+                        n = nc
+                        pa = XA + RA * yc
+                        pb = pa - rc
+                        delta = dc
+                        # the curvature radii at the new points
+                        NA, gA, HA = spec.gauge_hess(yc, sA, eA)
+                        NB, gB, HB = spec.gauge_hess(zc, sB, eB)
+                    if cc == 0:
+                        fl = fl | FLAG_CN_UNCONVERGED
+                        wp.atomic_add(stats, STAT_CN_UNCONVERGED, 1)
+            if conv == 0 and touching:
+                # a failure matters only where the result is used as a contact; an unconverged solve of a separated
+                # pair is continued from its warm start next step
+                fl = fl | FLAG_FAILED
+                wp.atomic_add(stats, STAT_FAILURES, 1)
+            inf = fl | ((ita + itb) << INFO_ITER_SHIFT)
+            ka = wp.abs(spec.mean_curvature(gA, HA))
+            kb = wp.abs(spec.mean_curvature(gB, HB))
+            tiny = scalar(1.0e-30)
+            rr = wp.vec2(float(scalar(1.0) / wp.max(ka, tiny)), float(scalar(1.0) / wp.max(kb, tiny)))
+            # outputs: rounded to float32 once (identities in float32)
+            st = STATUS_NONE
+            ov = float(wp.min(delta, scalar(0.0)))
+            if touching:
+                st = STATUS_CONTACT
+                ov = float(delta)
+            return st, wp.vec3(n), ov, wp.vec3(pa), wp.vec3(pb), rr, inf
+
+        return solve
+
+    solve = _make_solve(deepest, False)
+    solve_direct = _make_solve(_make_deepest(spec, general, settings, fallback=False), True)
 
     @wp.func
     def pair_geometry(
@@ -834,7 +861,7 @@ def make_pair_geometry(
         )
 
     _GEOMETRY[key] = pair_geometry
-    _STAGES[key] = (prefilter, solve)
+    _STAGES[key] = (prefilter, solve, solve_direct)
     return pair_geometry
 
 
@@ -844,10 +871,19 @@ def make_pair_stages(
     precision: str = "float32",
 ):
     """The two halves of :func:`make_pair_geometry`'s function (not for the closed-form spheres), for the compacted
-    contact stage (``contact_step.py``): ``prefilter(p, pair_i, pair_j, x, q, semi_axes, exponents,
-    bounding_radius, equivalent_radius, warm_a, warm_flag) -> int`` (``PREFILTER_PENDING``, ``_FILTERED`` or
-    ``_CULLED``; reads only), and ``solve(p, <pair_geometry's arguments>)``, the solves and geometry of a pair the
-    prefilter passed, with ``pair_geometry``'s outputs. ``pair_geometry`` is exactly the one, then the other."""
+    contact stage (``contact_step.py``), and the second half without the fallback: ``(prefilter, solve,
+    solve_direct)``.
+
+    * ``prefilter(p, pair_i, pair_j, x, q, semi_axes, exponents, bounding_radius, equivalent_radius, warm_a,
+      warm_flag) -> int``: ``PREFILTER_PENDING``, ``_FILTERED`` or ``_CULLED``; reads only.
+    * ``solve(p, <pair_geometry's arguments>)``: the solves and geometry of a pair the prefilter passed, with
+      ``pair_geometry``'s outputs. ``pair_geometry`` is exactly ``prefilter``, then ``solve``.
+    * ``solve_direct``: ``solve`` with the direct (warm or centre-line) solves only. Where one of them fails it
+      returns status ``STATUS_DEFERRED`` and writes nothing (its warm starts included); ``solve`` run afterwards
+      on that slot then gives exactly what it gives in one pass. Elsewhere the two agree: the fallback runs only
+      where a direct solve failed. The homotopy fallback holds a second solver (general exponents) inline, which
+      the GPU compiler allocates registers for in every thread even though few pairs need it (ptxas, sm_90,
+      float32: 253-255 registers per thread with it, 164-198 without; ``bench/cuda_codegen.py``)."""
     settings = settings or NarrowphaseSettings()
     make_pair_geometry(exponents, settings, precision, False)
     return _STAGES[(exponents, settings, precision, False)]

@@ -34,6 +34,7 @@ from sqwarp.kernels.contact_force import (
     make_contact_law,
 )
 from sqwarp.kernels.contact_step import (
+    ACTIVE_BLOCK_DIM,
     launch_compacted_contact_step,
     launch_contact_step,
     make_compacted_contact_kernels,
@@ -155,9 +156,17 @@ class Solver:
             of ``contact_geometry``, as the two coincide for spheres).
         compact: run the fused stage as two launches, a cheap prefilter of every slot that lists the pairs
             needing the solves, then the solves and contact law of the listed pairs only (default True; bitwise
-            equal on the CPU; on the GPU the solves then run in warps of pairs that need them). Not used with
-            ``fused=False``, the closed-form spheres (no solves) or ``deterministic`` (the list order varies
-            on the GPU); :attr:`compact` says whether it is in use.
+            equal on the CPU where no pair needs the fallback; on the GPU the solves then run in warps of pairs
+            that need them). Not used with ``fused=False``, the closed-form spheres (no solves) or
+            ``deterministic`` (the list order varies on the GPU); :attr:`compact` says whether it is in use.
+        defer_fallback: with ``compact``, solve the listed pairs without the homotopy fallback and run the few
+            whose direct solve failed in a pass of their own, with it (default True): the same results per pair
+            (a deferred pair's forces are summed after the others'), and on the GPU a solve kernel with about two
+            thirds of the registers (``make_compacted_contact_kernels``).
+        contact_block_dim: CUDA threads per block of the compacted stage's solve kernels (default
+            ``ACTIVE_BLOCK_DIM``, 128); ``contact_max_registers``: their register cap per thread (CUDA
+            ``__maxnreg__``; default None, the compiler's choice). Launch tuning only: the results do not
+            depend on them.
     """
 
     def __init__(
@@ -178,6 +187,9 @@ class Solver:
         contact_geometry: str | None = None,
         closed_form_spheres: bool = True,
         compact: bool = True,
+        defer_fallback: bool = True,
+        contact_block_dim: int | None = None,
+        contact_max_registers: int | None = None,
     ) -> None:
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive finite time step [s], got {dt}")
@@ -219,6 +231,11 @@ class Solver:
         self._contact_kernel = None
         self._compact_kernels = None
         self._compact_asked = bool(compact)
+        self.defer_fallback = bool(defer_fallback)
+        """Whether the compacted stage defers failed direct solves to a fallback pass (``defer_fallback``)."""
+        self.contact_block_dim, self.contact_max_registers = _launch_tuning(
+            ACTIVE_BLOCK_DIM if contact_block_dim is None else contact_block_dim, contact_max_registers
+        )
         self._active_count = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._graph = None
         self.set_narrowphase_settings(settings)
@@ -270,11 +287,19 @@ class Solver:
         )
         self._graph = None
 
-    def set_narrowphase_settings(self, settings: NarrowphaseSettings, compact: bool | None = None) -> None:
-        """Use other narrow-phase settings (and with ``compact`` not None, switch the compacted contact stage)
-        from the next step on (host side, between blocks; e.g. to compare variants on one bed). The contact
-        geometry mode follows ``settings.common_normal``; the warm starts and histories are kept. Invalidates a
-        captured graph."""
+    def set_narrowphase_settings(
+        self,
+        settings: NarrowphaseSettings,
+        compact: bool | None = None,
+        defer_fallback: bool | None = None,
+        contact_block_dim: int | None = None,
+        contact_max_registers: int | None | str = "keep",
+    ) -> None:
+        """Use other narrow-phase settings from the next step on (host side, between blocks; e.g. to compare
+        variants on one bed); ``compact``, ``defer_fallback``, ``contact_block_dim`` switch the compacted contact
+        stage, its deferred fallback and its block size where not None, ``contact_max_registers`` its register
+        cap where not ``"keep"`` (see the constructor). The contact geometry mode follows
+        ``settings.common_normal``; the warm starts and histories are kept. Invalidates a captured graph."""
         self.settings = settings
         """The narrow-phase settings in use."""
         self.geometry_mode = "common_normal" if settings.common_normal else "deepest_point"
@@ -284,11 +309,23 @@ class Solver:
         self._narrow = make_narrowphase_kernel(cls, settings, self.precision, spheres)
         if compact is not None:
             self._compact_asked = bool(compact)
+        if defer_fallback is not None:
+            self.defer_fallback = bool(defer_fallback)
+        self.contact_block_dim, self.contact_max_registers = _launch_tuning(
+            self.contact_block_dim if contact_block_dim is None else contact_block_dim,
+            self.contact_max_registers if contact_max_registers == "keep" else contact_max_registers,
+        )
         self.compact = self._compact_asked and self.fused and not spheres and not self.deterministic
         """Whether the compacted contact stage is in use (asked for, fused, iterative geometry, not
         deterministic)."""
         # only the kernels this configuration launches are made (each one made joins its module's next build)
-        self._compact_kernels = make_compacted_contact_kernels(cls, settings, self.precision) if self.compact else None
+        self._compact_kernels = (
+            make_compacted_contact_kernels(
+                cls, settings, self.precision, self.defer_fallback, self.contact_block_dim, self.contact_max_registers
+            )
+            if self.compact
+            else None
+        )
         self._contact_kernel = (
             make_contact_kernel(cls, settings, self.precision, self.deterministic, spheres)
             if self.fused and not self.compact
@@ -561,3 +598,12 @@ class Solver:
             state.time += k * self.dt
             self.diagnostics.steps += k
             self.diagnostics.blocks += 1
+
+
+def _launch_tuning(block_dim: int, max_registers: int | None) -> tuple[int, int | None]:
+    """Validated CUDA launch options of the compacted stage's solve kernels (``Solver``)."""
+    if int(block_dim) not in (32, 64, 128, 256, 512, 1024):
+        raise ValueError(f"contact_block_dim must be a power of two in [32, 1024], got {block_dim}")
+    if max_registers is not None and not 32 <= int(max_registers) <= 255:
+        raise ValueError(f"contact_max_registers must be in [32, 255] or None, got {max_registers}")
+    return int(block_dim), None if max_registers is None else int(max_registers)

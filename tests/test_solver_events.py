@@ -268,6 +268,67 @@ def test_compacted_contact_stage_equals_fused(device, bed, precision, steps):
     assert not Solver(model, 1.0e-5, fused=False).compact
 
 
+@pytest.mark.parametrize("bed", ["elongated", "blocky"])
+def test_deferred_fallback_equals_inline_fallback(device, bed):
+    """The compacted stage's deferred fallback (the listed pairs solved without the homotopy, those whose direct
+    solve failed run afterwards in a pass with it) against the same stage with the fallback inline and against
+    the single fused kernel (the unoptimised reference), one contact evaluation from the same state. The bed is
+    run 1,500 steps with the default settings, then evaluated cold (warm-start flags cleared, as for new pairs:
+    centre-line starts, no cull) with ``max_iter`` cut to 3, so that many direct solves fail and go to the
+    fallback (at least 5 deferred pairs and 5 not deferred are required). Per slot the deferred pass runs the very
+    function the inline stage runs, from the same slot data (the direct pass writes nothing for a pair it
+    defers): status, overlap, warm starts and flags, tangential history, normal force, elastic energy and the
+    failure and fallback counters must be equal bit for bit, on CPU and CUDA. The per-particle sums of forces
+    and torques differ only in the order of their terms (a deferred pair's are added last; on CUDA the atomics'
+    order varies anyway): for k terms of float32 the two orders differ by at most 2 k u sum |term| (u = 2^-24),
+    each force term bounded by (1 + mu) |F_n| and each torque term by that times the body's bounding radius."""
+    from dataclasses import replace
+
+    model, st = _elongated_bed(device) if bed == "elongated" else _pack(device)
+    solver = Solver(model, 2.0e-5, check_interval=100)
+    assert solver.compact and solver.defer_fallback
+    solver.simulate(st, 1500)
+    settings = replace(solver.settings, max_iter=3)
+    names = ("status", "overlap", "warm_a", "warm_b", "warm_flag", "hist_xi", "hist_es", "normal_force", "elastic")
+    c = solver.contacts
+    saved = {k: getattr(c, k).numpy().copy() for k in names + ("stats",)}
+    saved["warm_flag"][:] = 0
+    runs = {}
+    for variant, compact, defer in (("deferred", True, True), ("inline", True, False), ("fused", False, False)):
+        for k, a in saved.items():
+            getattr(c, k).assign(a)
+        for a in (st.f, st.t, st.dissipated):
+            a.zero_()
+        solver.set_narrowphase_settings(settings, compact=compact, defer_fallback=defer)
+        solver._pair_contacts(st, solver.dt)
+        deferred = listed = 0
+        if compact:
+            listed = int(solver._active_count.numpy()[0])
+            deferred = int(np.count_nonzero(solver.pairs.scratch.numpy()[:listed] < 0))
+        runs[variant] = ({k: getattr(c, k).numpy().copy() for k in names + ("stats",)}, st.f.numpy(), st.t.numpy())
+        runs[variant] += ((deferred, listed),)
+    n = int(solver.pairs.pair_count.numpy()[0])
+    ref, f_ref, t_ref, _ = runs["fused"]
+    (deferred, listed), (inline_deferred, _) = runs["deferred"][3], runs["inline"][3]
+    assert deferred >= 5 and listed - deferred >= 5 and inline_deferred == 0, (deferred, listed)
+    assert ref["stats"][1] > saved["stats"][1]  # fallbacks ran
+    for variant in ("deferred", "inline"):
+        arrs, f, t, _ = runs[variant]
+        for k in names:
+            assert np.array_equal(arrs[k][:n], ref[k][:n]), (variant, k)
+        assert np.array_equal(arrs["stats"], ref["stats"]), variant
+        # the bound on reordered float32 sums, per particle
+        touching = ref["status"][:n] == 1
+        i, j = solver.pairs.pair_i.numpy()[:n][touching], solver.pairs.pair_j.numpy()[:n][touching]
+        term = (1.0 + model.material.friction) * np.abs(ref["normal_force"][:n][touching]).astype(np.float64)
+        k_terms = np.bincount(i, minlength=model.particle_count) + np.bincount(j, minlength=model.particle_count)
+        sum_terms = np.bincount(i, term, model.particle_count) + np.bincount(j, term, model.particle_count)
+        bound_f = 2.0 * k_terms * 2.0**-24 * sum_terms + 1e-30
+        bound_t = bound_f * model.bounding_radius.numpy()
+        assert np.all(np.abs(f - f_ref).max(axis=1) <= bound_f), variant
+        assert np.all(np.abs(t - t_ref).max(axis=1) <= bound_t), variant
+
+
 def _elongated_bed(device: str, x=None, q=None, v=None, w=None):
     s = Superquadric.from_aspect(3.0, 2.0, 0.01)
     lo, hi = (0.0, 0.0, 0.0), (0.11, 0.11, 0.12)
