@@ -102,14 +102,15 @@ case "$1" in
     B --n 23000 --shapes A1-B2 --steps 1000 --settle-steps 6000 --two-kernel
     ;;
   cull)
-    # session 7: the separating-axis cull and the compacted contact stage on the settled 1e6 beds (the default, then
-    # on the same bed the fused kernel with the cull and without either, --compare), each profiled, then 1e6 A1-B2
-    # (closed-form spheres); within BUDGET seconds
+    # sessions 7-8: the separating-axis cull, the compacted contact stage and its deferred fallback and launch
+    # options on the settled 1e6 beds (the default, then on the same bed: session 7's stage [nodefer], 256-thread
+    # blocks, register caps 128 and 96, the fused kernel with the cull [nocompact] and without [neither];
+    # --compare), each profiled, then 1e6 A1-B2 (closed-form spheres); within BUDGET seconds
     end=$(( $(date +%s) + ${BUDGET:-540} ))
     L="$OUT/bench_cull.log"
     : > "$L"
-    for args in "--n 1000000 --shapes A3-B2 --steps 200 --settle-steps 15000 --compare nocompact neither --profile 50 --baseline .gpu/example_dem.py" \
-                "--n 1000000 --shapes A1-B5 --steps 200 --settle-steps 15000 --compare nocompact neither --profile 50" \
+    for args in "--n 1000000 --shapes A3-B2 --steps 200 --settle-steps 15000 --compare ${CMP:-nodefer b256 r128 r96 nocompact neither} --profile 50 --baseline .gpu/example_dem.py" \
+                "--n 1000000 --shapes A1-B5 --steps 200 --settle-steps 15000 --compare ${CMP:-nodefer b256 r128 r96 nocompact neither} --profile 50" \
                 "--n 1000000 --shapes A1-B2 --steps 200 --settle-steps 6000"; do
       left=$(( end - $(date +%s) ))
       [ $left -le 10 ] && { echo "out of time before: $args" | tee -a "$L"; break; }

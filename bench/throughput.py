@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 import warp as wp
+from sqwarp.kernels.contact_step import ACTIVE_BLOCK_DIM
 from sqwarp.kernels.narrowphase import FLAG_CULLED
 
 LAYERS = 12
@@ -169,8 +170,14 @@ def run_case(
     for name in compare:
         from dataclasses import replace
 
-        vcull, vcompact = VARIANTS[name]
-        solver.set_narrowphase_settings(replace(solver.settings, separating_axis_cull=vcull), compact=vcompact)
+        v = {**_DEFAULT_STAGE, **VARIANTS[name]}
+        solver.set_narrowphase_settings(
+            replace(solver.settings, separating_axis_cull=v["cull"]),
+            compact=v["compact"],
+            defer_fallback=v["defer"],
+            contact_block_dim=v["block_dim"],
+            contact_max_registers=v["max_registers"],
+        )
         r2 = time_steps(tag, model, state, solver, steps, None, profile_steps)
         r2.update(settle_steps=settle_steps, snapshot=snapshot, skin_factor=skin_factor, same_bed_as=first)
         r2["variant"] = name
@@ -179,8 +186,21 @@ def run_case(
     return out
 
 
-# --compare variants: (separating-axis cull, compacted contact stage)
-VARIANTS = {"default": (True, True), "nocull": (False, True), "nocompact": (True, False), "neither": (False, False)}
+# --compare variants of the contact stage, each what it changes from the default: the separating-axis cull, the
+# compacted stage, its deferred fallback, the CUDA block size and register cap of its solve kernels ("nodefer" is
+# session 7's stage: fallback inline, 256-thread blocks; "neither" session 6's)
+_DEFAULT_STAGE = {"cull": True, "compact": True, "defer": True, "block_dim": ACTIVE_BLOCK_DIM, "max_registers": None}
+VARIANTS = {
+    "default": {},
+    "nocull": {"cull": False},
+    "nocompact": {"compact": False},
+    "neither": {"cull": False, "compact": False},
+    "nodefer": {"defer": False, "block_dim": 256},
+    "b256": {"block_dim": 256},
+    "b64": {"block_dim": 64},
+    "r128": {"max_registers": 128},
+    "r96": {"max_registers": 96},
+}
 
 
 def time_steps(tag: str, model, state, solver, steps: int, mem0: int | None, profile_steps: int) -> dict:
@@ -249,6 +269,9 @@ def time_steps(tag: str, model, state, solver, steps: int, mem0: int | None, pro
         "common_normal_unconverged_rate": float(st1[2] - st0[2]) / solves,
         "separating_axis_cull": solver.settings.separating_axis_cull,
         "compacted_contact_stage": solver.compact,
+        "deferred_fallback": solver.compact and solver.defer_fallback,
+        "contact_block_dim": solver.contact_block_dim if solver.compact else None,
+        "contact_max_registers": solver.contact_max_registers if solver.compact else None,
         # share of the stored pairs the cull proved apart without a solve, in one evaluation after the timing
         "culled_fraction_of_pairs": float(np.mean((flags & FLAG_CULLED) != 0)) if count else 0.0,
         "pair_list_capacity_per_particle": solver.pairs.capacity / n,
