@@ -278,10 +278,14 @@ def test_deferred_fallback_equals_inline_fallback(device, bed):
     fallback (at least 5 deferred pairs and 5 not deferred are required). Per slot the deferred pass runs the very
     function the inline stage runs, from the same slot data (the direct pass writes nothing for a pair it
     defers): status, overlap, warm starts and flags, tangential history, normal force, elastic energy and the
-    failure and fallback counters must be equal bit for bit, on CPU and CUDA. The per-particle sums of forces
-    and torques differ only in the order of their terms (a deferred pair's are added last; on CUDA the atomics'
-    order varies anyway): for k terms of float32 the two orders differ by at most 2 k u sum |term| (u = 2^-24),
-    each force term bounded by (1 + mu) |F_n| and each torque term by that times the body's bounding radius."""
+    failure and fallback counters must be equal bit for bit on the CPU. On CUDA each kernel is compiled on its
+    own, and the compiler may contract a multiply-add differently in another kernel: the statuses, flags and
+    counters must still be equal, the float results equal to well within the solve's tolerance (``tol`` 2e-5 on
+    the normal's angle; rtol 1e-4 of the value). The per-particle sums of forces and torques differ only in the
+    order of their terms (a deferred pair's are added last; on CUDA the atomics' order varies anyway): for k
+    terms of float32 the two orders differ by at most 2 k u sum |term| (u = 2^-24), each force term bounded by
+    (1 + mu) |F_n| and each torque term by that times the body's bounding radius (on CUDA plus the terms' own
+    rtol 1e-4)."""
     from dataclasses import replace
 
     model, st = _elongated_bed(device) if bed == "elongated" else _pack(device)
@@ -312,10 +316,17 @@ def test_deferred_fallback_equals_inline_fallback(device, bed):
     (deferred, listed), (inline_deferred, _) = runs["deferred"][3], runs["inline"][3]
     assert deferred >= 5 and listed - deferred >= 5 and inline_deferred == 0, (deferred, listed)
     assert ref["stats"][1] > saved["stats"][1]  # fallbacks ran
+    exact = device == "cpu"
     for variant in ("deferred", "inline"):
         arrs, f, t, _ = runs[variant]
         for k in names:
-            assert np.array_equal(arrs[k][:n], ref[k][:n]), (variant, k)
+            a, b = arrs[k][:n], ref[k][:n]
+            if exact or a.dtype.kind == "i":
+                assert np.array_equal(a, b), (variant, k)
+            else:
+                # warm starts: octahedral coordinates in [-1, 1]; lengths, forces, energies: relative
+                atol = 1e-4 if k.startswith("warm") else 1e-12
+                assert np.allclose(a, b, rtol=1e-4, atol=atol), (variant, k, np.abs(a - b).max())
         assert np.array_equal(arrs["stats"], ref["stats"]), variant
         # the bound on reordered float32 sums, per particle
         touching = ref["status"][:n] == 1
@@ -323,7 +334,7 @@ def test_deferred_fallback_equals_inline_fallback(device, bed):
         term = (1.0 + model.material.friction) * np.abs(ref["normal_force"][:n][touching]).astype(np.float64)
         k_terms = np.bincount(i, minlength=model.particle_count) + np.bincount(j, minlength=model.particle_count)
         sum_terms = np.bincount(i, term, model.particle_count) + np.bincount(j, term, model.particle_count)
-        bound_f = 2.0 * k_terms * 2.0**-24 * sum_terms + 1e-30
+        bound_f = (2.0 * k_terms * 2.0**-24 + (0.0 if exact else 1e-4)) * sum_terms + 1e-30
         bound_t = bound_f * model.bounding_radius.numpy()
         assert np.all(np.abs(f - f_ref).max(axis=1) <= bound_f), variant
         assert np.all(np.abs(t - t_ref).max(axis=1) <= bound_t), variant
