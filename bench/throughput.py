@@ -187,8 +187,9 @@ def run_case(
 
 
 # --compare variants of the contact stage, each what it changes from the default: the separating-axis cull, the
-# compacted stage, its deferred fallback, the CUDA block size and register cap of its solve kernels ("nodefer" is
-# session 7's stage: fallback inline, 256-thread blocks; "neither" session 6's)
+# compacted stage, its deferred fallback, the CUDA block size and register cap of its solve kernels ("nodefer":
+# fallback inline, 256-thread blocks, session 7's stage but for the reload of the pair's data after the solves;
+# "neither": the fused kernel without the cull, session 6's stage)
 _DEFAULT_STAGE = {"cull": True, "compact": True, "defer": True, "block_dim": ACTIVE_BLOCK_DIM, "max_registers": None}
 VARIANTS = {
     "default": {},

@@ -223,10 +223,11 @@ def make_contact_kernel(
 _COMPACTED: dict = {}
 _ACTIVE: dict = {}
 
-# The active kernels' launch options on CUDA. In float32 the direct-solve kernel needs 164-198 registers per thread
-# (ptxas, sm_90; bench/cuda_codegen.py), so a 256-thread block fits once in an SM's 64 K registers (8 warps) and a
-# 128-thread block three times (12 warps): more warps to hide the latency of the gathers and of the Newton
-# iterations' dependent arithmetic. No shared memory or barriers, so nothing else depends on the block size.
+# The active kernels' launch options on CUDA. In float32 the direct-solve kernel needs 144-146 registers per thread
+# for one exponent class (176 for mixed exponents; ptxas, sm_90; bench/cuda_codegen.py), so a 256-thread block
+# fits once in an SM's 64 K registers (8 warps) and a 128-thread block three times (12 warps): more warps to hide
+# the latency of the gathers and of the Newton iterations' dependent arithmetic. No shared memory or barriers, so
+# nothing else depends on the block size.
 ACTIVE_BLOCK_DIM = 128
 
 
@@ -348,7 +349,7 @@ def make_compacted_contact_kernels(
     In the fused kernel a warp of 32 slots takes as long as its slowest slot, and nearly every warp holds a
     touching pair (two solves and the contact law) among slots that were rejected or culled at once; here the
     solves run in warps of active slots only, and without the fallback's second solver inline the active kernel
-    needs about two thirds of the registers (``make_pair_stages``). On one thread (CPU) the list is in slot
+    needs about 60-70 % of the registers (``make_pair_stages``). On one thread (CPU) the list is in slot
     order, so without deferred slots the forces are summed in the fused kernel's order and the results are
     bitwise equal; a deferred slot's forces are added after the others'. On the GPU the list order depends on
     the atomic appends, so the stage is not used in deterministic mode (``Solver``). ``block_dim`` and

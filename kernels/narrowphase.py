@@ -710,6 +710,10 @@ def make_pair_geometry(
             # starts are stored as directions (octahedral, 8 bytes): the solve projects its start radially onto the
             # surface anyway
             wf = int(warm_flag[p])
+            # B's body frame -> A's body frame, formed before A's solve so that RA and D need not stay live
+            # through it (registers: bench/cuda_codegen.py)
+            M2 = wp.transpose(M)
+            t2 = wp.transpose(RA) * D
             ya, ca, ita, fa_, fba = deepest(vec3(oct_decode(warm_a[p])), wf & 1, sA, eA, rA, sB, eB, rB, M, t)
             if wp.static(DEFER):
                 if ca == 0:
@@ -724,9 +728,6 @@ def make_pair_geometry(
                     wp.atomic_add(stats, STAT_FALLBACKS, 1)
                 inf0 = (FLAG_FALLBACK * fba) | (ita << INFO_ITER_SHIFT)
                 return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), inf0
-            # B's body frame -> A's body frame
-            M2 = wp.transpose(M)
-            t2 = wp.transpose(RA) * D
             yb, cb, itb, fb_, fbb = deepest(vec3(oct_decode(warm_b[p])), (wf >> 1) & 1, sB, eB, rB, sA, eA, rA, M2, t2)
             if wp.static(DEFER):
                 if cb == 0:
@@ -734,6 +735,12 @@ def make_pair_geometry(
             # A's warm start is stored only now: a deferred pair must find its slot as it was
             warm_a[p] = oct_encode(wp.vec3(ya))
             warm_b[p] = oct_encode(wp.vec3(yb))
+            # the pair's data again for the geometry, read after the stores above (which the compiler must assume
+            # may alias them), so that it is reloaded rather than kept in registers through both solves (on sm_90
+            # 146 instead of 167 registers for the direct-solve kernel; the same values)
+            XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t = _setup(
+                p, pair_i, pair_j, x, q, semi_axes, exponents_, equivalent_radius
+            )
             conv = ca * cb
             NA, gA, HA = spec.gauge_hess(ya, sA, eA)
             NB, gB, HB = spec.gauge_hess(yb, sB, eB)
@@ -883,7 +890,7 @@ def make_pair_stages(
       on that slot then gives exactly what it gives in one pass. Elsewhere the two agree: the fallback runs only
       where a direct solve failed. The homotopy fallback holds a second solver (general exponents) inline, which
       the GPU compiler allocates registers for in every thread even though few pairs need it (ptxas, sm_90,
-      float32: 253-255 registers per thread with it, 164-198 without; ``bench/cuda_codegen.py``)."""
+      float32: 237-255 registers per thread with it, 144-176 without; ``bench/cuda_codegen.py``)."""
     settings = settings or NarrowphaseSettings()
     make_pair_geometry(exponents, settings, precision, False)
     return _STAGES[(exponents, settings, precision, False)]

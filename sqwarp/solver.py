@@ -161,8 +161,8 @@ class Solver:
             ``deterministic`` (the list order varies on the GPU); :attr:`compact` says whether it is in use.
         defer_fallback: with ``compact``, solve the listed pairs without the homotopy fallback and run the few
             whose direct solve failed in a pass of their own, with it (default True): the same results per pair
-            (a deferred pair's forces are summed after the others'), and on the GPU a solve kernel with about two
-            thirds of the registers (``make_compacted_contact_kernels``).
+            (a deferred pair's forces are summed after the others'), and on the GPU a solve kernel with fewer
+            registers, so more warps resident (``make_compacted_contact_kernels``, ``bench/cuda_codegen.py``).
         contact_block_dim: CUDA threads per block of the compacted stage's solve kernels (default
             ``ACTIVE_BLOCK_DIM``, 128); ``contact_max_registers``: their register cap per thread (CUDA
             ``__maxnreg__``; default None, the compiler's choice). Launch tuning only: the results do not
