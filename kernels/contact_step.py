@@ -9,9 +9,10 @@ instead of the radii), and less memory traffic. Two forms:
 
 * ``make_contact_kernel``: one fused kernel over every slot (``Solver(compact=False)``, the closed-form spheres
   and deterministic mode);
-* ``make_compacted_contact_kernels`` (the solver's default): the same work in two launches, a cheap prefilter of
-  every slot that lists the pairs needing the solves, then the solves and contact law of the listed pairs, so
-  that the solves run in warps of pairs that need them.
+* ``make_compacted_contact_kernels`` (the solver's default): the same work in three launches, a cheap prefilter
+  of every slot that lists the pairs needing the solves, then the direct solves and contact law of the listed
+  pairs, so that the solves run in warps of pairs that need them, then the homotopy fallback for the few listed
+  pairs whose direct solve failed (deferred there, so that the main solve kernel needs far fewer registers).
 
 All paths call the same device functions (``make_pair_geometry`` or its two halves ``make_pair_stages``, and
 ``slot_contact_law``), so they give the same forces; the full geometry stays available on demand
