@@ -154,7 +154,7 @@ class Solver:
             geometry in closed form (centre line, ``delta = a_A + a_B - |x_B - x_A|``) instead of by the
             deepest-point iterations, which converge to it (default True; either geometry serves both options
             of ``contact_geometry``, as the two coincide for spheres).
-        compact: run the fused stage as two launches, a cheap prefilter of every slot that lists the pairs
+        compact: run the fused stage in separate launches, a cheap prefilter of every slot that lists the pairs
             needing the solves, then the solves and contact law of the listed pairs only (default True; bitwise
             equal on the CPU where no pair needs the fallback; on the GPU the solves then run in warps of pairs
             that need them). Not used with ``fused=False``, the closed-form spheres (no solves) or
