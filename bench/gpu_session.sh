@@ -103,7 +103,7 @@ case "$1" in
     ;;
   cull)
     # sessions 7-8: the separating-axis cull, the compacted contact stage and its deferred fallback and launch
-    # options on the settled 1e6 beds (the default, then on the same bed: session 7's stage [nodefer], 256-thread
+    # options on the settled 1e6 beds (the default, then on the same bed: the fallback inline [nodefer], 256-thread
     # blocks, register caps 128 and 96, the fused kernel with the cull [nocompact] and without [neither];
     # --compare), each profiled, then 1e6 A1-B2 (closed-form spheres); within BUDGET seconds
     end=$(( $(date +%s) + ${BUDGET:-540} ))

@@ -300,6 +300,11 @@ class Solver:
         stage, its deferred fallback and its block size where not None, ``contact_max_registers`` its register
         cap where not ``"keep"`` (see the constructor). The contact geometry mode follows
         ``settings.common_normal``; the warm starts and histories are kept. Invalidates a captured graph."""
+        # validated first, so that a bad value changes nothing
+        block_dim, max_registers = _launch_tuning(
+            self.contact_block_dim if contact_block_dim is None else contact_block_dim,
+            self.contact_max_registers if contact_max_registers == "keep" else contact_max_registers,
+        )
         self.settings = settings
         """The narrow-phase settings in use."""
         self.geometry_mode = "common_normal" if settings.common_normal else "deepest_point"
@@ -311,10 +316,7 @@ class Solver:
             self._compact_asked = bool(compact)
         if defer_fallback is not None:
             self.defer_fallback = bool(defer_fallback)
-        self.contact_block_dim, self.contact_max_registers = _launch_tuning(
-            self.contact_block_dim if contact_block_dim is None else contact_block_dim,
-            self.contact_max_registers if contact_max_registers == "keep" else contact_max_registers,
-        )
+        self.contact_block_dim, self.contact_max_registers = block_dim, max_registers
         self.compact = self._compact_asked and self.fused and not spheres and not self.deterministic
         """Whether the compacted contact stage is in use (asked for, fused, iterative geometry, not
         deterministic)."""

@@ -340,6 +340,26 @@ def test_deferred_fallback_equals_inline_fallback(device, bed):
         assert np.all(np.abs(t - t_ref).max(axis=1) <= bound_t), variant
 
 
+def test_contact_stage_launch_options_validated(device):
+    """Bad launch options of the compacted stage stop at once with the option named (interfaces.md, bad input),
+    from the constructor and from ``set_narrowphase_settings``, and leave the solver's options as they were; valid
+    ones are kept, ``"keep"`` keeps the register cap and None clears it."""
+    model, _ = _pack(device)
+    with pytest.raises(ValueError, match="contact_block_dim"):
+        Solver(model, 1e-5, contact_block_dim=100)
+    with pytest.raises(ValueError, match="contact_max_registers"):
+        Solver(model, 1e-5, contact_max_registers=300)
+    solver = Solver(model, 1e-5, contact_block_dim=64, contact_max_registers=128)
+    assert (solver.contact_block_dim, solver.contact_max_registers) == (64, 128)
+    with pytest.raises(ValueError, match="contact_block_dim"):
+        solver.set_narrowphase_settings(solver.settings, contact_block_dim=0)
+    assert (solver.contact_block_dim, solver.contact_max_registers) == (64, 128)
+    solver.set_narrowphase_settings(solver.settings, contact_block_dim=256)
+    assert (solver.contact_block_dim, solver.contact_max_registers) == (256, 128)
+    solver.set_narrowphase_settings(solver.settings, contact_max_registers=None)
+    assert solver.contact_max_registers is None and solver.compact and solver._compact_kernels[2] is not None
+
+
 def _elongated_bed(device: str, x=None, q=None, v=None, w=None):
     s = Superquadric.from_aspect(3.0, 2.0, 0.01)
     lo, hi = (0.0, 0.0, 0.0), (0.11, 0.11, 0.12)
