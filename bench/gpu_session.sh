@@ -29,6 +29,11 @@ if [ -f .gpu/warp-clang.so.xz ] && [ ! -f "$HOME/wstage/site/warp/bin/warp-clang
     && [ "$(sha256sum "$HOME/wstage/site/warp/bin/warp-clang.so.tmp" | cut -d' ' -f1)" = "$(cat .gpu/warp-clang.so.sha256)" ] \
     && mv "$HOME/wstage/site/warp/bin/warp-clang.so.tmp" "$HOME/wstage/site/warp/bin/warp-clang.so"
 fi
+# CUDA kernels built ahead of time on a CPU machine (bench/prebuild_cuda.py): unpacked into Warp's kernel cache,
+# they are loaded instead of compiled; a module whose code differs here is compiled as usual
+for k in .gpu/kcache*.tar.xz; do
+  [ -f "$k" ] && mkdir -p "$HOME/.cache/warp/1.19.0" && tar -C "$HOME/.cache/warp/1.19.0" -xJf "$k" 2>> "$OUT/kcache.log"
+done
 case "$1" in
   tests_par)
     # the whole suite in one pytest, its tests spread over JOBS processes (pytest-xdist is on the GPU image; the
@@ -115,8 +120,11 @@ case "$1" in
       left=$(( end - $(date +%s) ))
       [ $left -le 10 ] && { echo "out of time before: $args" | tee -a "$L"; break; }
       timeout $left python3 bench/throughput.py --device cuda:0 --out "$OUT" --snapshot host $args 2>&1 \
-        | grep -v "^Module \|took" | tee -a "$L"
+        | tee -a "$L.raw" | grep -v "^Module \|took" | tee -a "$L"
     done
+    # module loads: from the carried cache ("cached") or built here ("compiled"), and the time they took
+    grep "^Module " "$L.raw" | grep -c "(cached)" | sed 's/^/modules loaded from the cache: /' | tee -a "$L"
+    grep "^Module " "$L.raw" | grep -c "(compiled)" | sed 's/^/modules compiled here: /' | tee -a "$L"
     ;;
   extra)
     # what the throughput study leaves: N = 1e7 (it runs; memory), the float64 narrow phase at 1e5, and whole
