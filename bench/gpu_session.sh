@@ -16,6 +16,10 @@
 #   precision: narrow-phase float32 vs float64 against the oracle (bench/precision.py), and throughput with the
 #            float64 narrow phase at N = 1e5 (compare with the float32 figures of "bench")
 #   study  : study cases (CASES, default short A1-B5, the Man et al. tube, tall A1-B2), deposition to rest
+# Kernels built ahead of time (bench/prebuild_cuda.py, on a CPU machine) and carried as .gpu/kcache*.tar.xz are
+# unpacked into the kernel cache first, e.g. for cull, one pack per bench invocation below:
+#   python bench/prebuild_cuda.py --out .gpu/kcache-a3b2.tar.xz -- bench/throughput.py --device cpu --n 300 \
+#     --steps 20 --settle-steps 2000 --shapes A3-B2 --compare <CMP> --profile 5
 # Results go to $OUT (JSON, logs); the card is named in every JSON.
 set -u
 export PYTHONUNBUFFERED=1 PYTHONPATH=$HOME/wstage/site

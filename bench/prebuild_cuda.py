@@ -23,21 +23,28 @@ import os
 import runpy
 import sys
 import tarfile
+import time
+from collections.abc import Callable
+
+compile_seconds = [0.0]
+"""Seconds spent in the sm_<arch> builds since :func:`record_cuda_builds` (0 for modules already in the cache)."""
 
 
-def record_cuda_builds(arch: int, dirs: set[str]) -> None:
+def record_cuda_builds(arch: int, dirs: set[str]) -> Callable[[], None]:
     """Makes every CPU load of a sqwarp module (and of its kernel factories' modules, named after the factory's
     locals) also compile that module, as it is at that moment, for sm_<arch> into the kernel cache, and adds the
     module's cache directory to ``dirs``.
 
     At the load, not at the end of the run: a kernel factory that adds a kernel to a module already loaded
     changes the module's hash, and the GPU run compiles each state the module passes through, in the same
-    order, since the same code creates and launches the same kernels there."""
+    order, since the same code creates and launches the same kernels there. Returns a function that undoes
+    this."""
     import warp as wp
     from warp._src import context
     from warp._src.context import Module
 
     original = Module.load
+    compile_seconds[0] = 0.0
     seen: set[tuple[str, bytes]] = set()
 
     def load(self, device, block_dim=None, *args, **kwargs):
@@ -47,15 +54,23 @@ def record_cuda_builds(arch: int, dirs: set[str]) -> None:
             key = (self.name, exec_.module_hash)
             if key not in seen:
                 seen.add(key)
+                t0 = time.perf_counter()
                 try:
                     paths = wp.compile_aot_module(self, arch=arch)
                 except Exception as exc:  # noqa: BLE001 - a module that fails here is compiled (and reported) on the GPU
                     print(f"prebuild: {self.name} not built: {exc}", file=sys.stderr)
                 else:
                     dirs.update(os.path.dirname(str(p)) for p in paths)
+                finally:
+                    compile_seconds[0] += time.perf_counter() - t0
         return exec_
 
     Module.load = load
+
+    def restore() -> None:
+        Module.load = original
+
+    return restore
 
 
 def pack(dirs: list[str], arch: int, out: str) -> int:
@@ -95,7 +110,10 @@ def main() -> None:
         # pytest and argparse leave through SystemExit; the kernels they created are what matters here
         print(f"prebuild: the command exited with {exc.code}", file=sys.stderr)
     n = pack(sorted(dirs), args.arch, args.out)
-    print(f"prebuild: {len(dirs)} modules, {n} files -> {args.out} ({os.path.getsize(args.out) / 1e6:.1f} MB)")
+    print(
+        f"prebuild: {len(dirs)} modules, {n} files -> {args.out} ({os.path.getsize(args.out) / 1e6:.1f} MB); "
+        f"{compile_seconds[0]:.1f} s in the sm_{args.arch} builds"
+    )
 
 
 if __name__ == "__main__":

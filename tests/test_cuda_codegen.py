@@ -82,3 +82,48 @@ def test_kernels_compile_for_cuda(device):
         assert paths, name
         compiled.append(name)
     assert any("contact_active" in n for n in compiled) and "sqwarp.kernels.walls" in compiled, compiled
+
+
+def test_prebuilt_cuda_modules_are_where_the_cuda_runtime_looks(device, tmp_path):
+    """``bench/prebuild_cuda.py`` packs, for each module a CPU run loads, the sm_90 cubin and metadata under the
+    names Warp's CUDA loader looks up in the kernel cache: ``<module identifier>/<output name>``, where the
+    identifier carries the hash of the module at its default block size (what a CUDA launch without a block size
+    loads) and the output name comes from Warp's own ``Module._get_compile_output_name`` for sm_90 (a cubin where
+    NVRTC supports the architecture). Reference: Warp's cache naming; exact file names, no tolerance. Skipped on
+    a CUDA device and where this Warp build has no CUDA compiler (as above)."""
+    if device != "cpu":
+        pytest.skip("the pack is built on a CPU machine")
+    if not _nvrtc_available():
+        pytest.skip("this Warp build has no CUDA compiler (NVRTC)")
+    import importlib.util
+    import pathlib
+    import tarfile
+
+    from warp._src.context import user_modules
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "bench" / "prebuild_cuda.py"
+    spec = importlib.util.spec_from_file_location("prebuild_cuda", path)
+    prebuild = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(prebuild)
+
+    dirs: set[str] = set()
+    restore = prebuild.record_cuda_builds(ARCH, dirs)
+    try:
+        model, st, solver = next(iter(_solver_configurations(device)))
+        solver.simulate(st, 5)
+    finally:
+        restore()
+    out = tmp_path / "kcache.tar.xz"
+    count = prebuild.pack(sorted(dirs), ARCH, str(out))
+    with tarfile.open(out) as tar:
+        names = set(tar.getnames())
+    assert count == len(names) > 0
+    # modules this run launched: the wall forces' (a shared module) and the compacted stage's three kernels
+    # (a module each)
+    modules = [user_modules["sqwarp.kernels.walls"]] + [k.module for k in solver._compact_kernels]
+    for module in modules:
+        ident = module.get_module_identifier(None)
+        binary = module._get_compile_output_name(None, output_arch=ARCH)
+        assert binary.endswith(f".sm{ARCH}.cubin"), binary
+        assert f"{ident}/{binary}" in names, (module.name, sorted(names))
+        assert f"{ident}/{module._get_meta_name()}" in names, (module.name, sorted(names))
