@@ -35,8 +35,10 @@ if [ -f .gpu/warp-clang.so.xz ] && [ ! -f "$HOME/wstage/site/warp/bin/warp-clang
 fi
 # CUDA kernels built ahead of time on a CPU machine (bench/prebuild_cuda.py): unpacked into Warp's kernel cache,
 # they are loaded instead of compiled; a module whose code differs here is compiled as usual
+# (packs built with the same Warp version: the cache directory is per version)
+KC="$HOME/.cache/warp/$(python3 -c 'import warp; print(warp.__version__)' 2>/dev/null)"
 for k in .gpu/kcache*.tar.xz; do
-  [ -f "$k" ] && mkdir -p "$HOME/.cache/warp/1.19.0" && tar -C "$HOME/.cache/warp/1.19.0" -xJf "$k" 2>> "$OUT/kcache.log"
+  [ -f "$k" ] && mkdir -p "$KC" && tar -C "$KC" -xJf "$k" 2>> "$OUT/kcache.log"
 done
 case "$1" in
   tests_par)

@@ -110,9 +110,12 @@ def main() -> None:
         # pytest and argparse leave through SystemExit; the kernels they created are what matters here
         print(f"prebuild: the command exited with {exc.code}", file=sys.stderr)
     n = pack(sorted(dirs), args.arch, args.out)
+    import warp as wp
+
+    # the kernel cache is per Warp version: the pack serves a GPU machine with this version only
     print(
         f"prebuild: {len(dirs)} modules, {n} files -> {args.out} ({os.path.getsize(args.out) / 1e6:.1f} MB); "
-        f"{compile_seconds[0]:.1f} s in the sm_{args.arch} builds"
+        f"{compile_seconds[0]:.1f} s in the sm_{args.arch} builds; Warp {wp.__version__}"
     )
 
 
