@@ -14,6 +14,13 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--device", action="store", default="cpu", help="Warp device for the tests (cpu, cuda, cuda:0)")
+    parser.addoption(
+        "--warp-debug",
+        action="store_true",
+        default=False,
+        help="compile kernels in Warp's debug mode: every array index is bounds-checked (an out-of-range index "
+        "aborts with its file and line on the CPU, where on a GPU it would read or corrupt other memory); slow",
+    )
 
 
 @pytest.fixture(scope="session")
@@ -21,6 +28,8 @@ def device(request: pytest.FixtureRequest) -> str:
     import warp as wp
 
     wp.config.quiet = True
+    if request.config.getoption("--warp-debug"):
+        wp.config.mode = "debug"
     wp.init()
     name = request.config.getoption("--device")
     if name != "cpu" and not wp.is_cuda_available():
