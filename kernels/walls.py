@@ -55,6 +55,7 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
         wall_radius: wp.array(dtype=float),
         law: ContactLaw,
         dt: float,
+        slots: int,
         hist_xi: wp.array(dtype=wp.vec3),
         hist_es: wp.array(dtype=float),
         hist_rs: wp.array(dtype=float),
@@ -62,10 +63,11 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
         f: wp.array(dtype=wp.vec3),
         torque: wp.array(dtype=wp.vec3),
         dissipated: wp.array(dtype=wp.float64),
-        wall_contact: wp.array(dtype=wp.int8),
+        slot_wall: wp.array(dtype=wp.int8),
         wall_normal_force: wp.array(dtype=float),
         wall_elastic: wp.array(dtype=float),
         wall_work: wp.array(dtype=wp.float64),
+        slot_overflow: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
         nw = wall_point.shape[0]
@@ -76,8 +78,13 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
         dsum = float(0.0)
         wsum = float(0.0)
         any_touch = int(0)
+        base = i * slots
+        # slots in use (a particle far from every wall has none: its walls then cost no slot reads)
+        used = int(0)
+        for s_ in range(slots):
+            if slot_wall[base + s_] != wp.int8(0):
+                used = used + 1
         for k in range(nw):
-            h = i * nw + k
             nrm = wall_normal[k]
             P = wall_point[k]
             touching = int(0)
@@ -117,6 +124,32 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
                 c = s + n_in * (0.5 * delta)
                 if delta > 0.0 and wp.dot(c - P, wall_edge_dir[k]) >= wall_edge_min[k]:
                     touching = 1
+                    # this contact's slot: the one holding wall k, else (a new contact) the first free one,
+                    # whose history is clear
+                    h = int(-1)
+                    free = int(-1)
+                    for s_ in range(slots):
+                        sw = int(slot_wall[base + s_])
+                        if sw == k + 1:
+                            h = base + s_
+                        if sw == 0 and free < 0:
+                            free = base + s_
+                    if h < 0 and free >= 0:
+                        h = free
+                        slot_wall[h] = wp.int8(k + 1)
+                        used = used + 1
+                    xi_old = wp.vec3(0.0)
+                    es_old = float(0.0)
+                    rs_old = float(0.0)
+                    if h >= 0:
+                        xi_old = hist_xi[h]
+                        es_old = hist_es[h]
+                        if law.radius_at_onset != 0:
+                            rs_old = hist_rs[h]
+                    else:
+                        # more walls touched at once than slots: this contact starts from a clear history
+                        # and keeps none; counted, and Solver.simulate reruns the block with more slots
+                        wp.atomic_add(slot_overflow, 0, 1)
                     NN, g, H = sf.gauge_hess(sb, abc, mn)
                     kc = wp.abs(mean_curvature(g, H))
                     if cyl:
@@ -124,18 +157,14 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
                         kc = wp.max(kc - 1.0 / Rc, 0.0)
                     r_star = clamp_radius(1.0 / wp.max(kc, 1.0e-30), equivalent_radius[i], law)
                     if law.radius_at_onset != 0:
-                        r_star = contact_radius(r_star, hist_rs[h], law)
+                        r_star = contact_radius(r_star, rs_old, law)
                     r = c - xi_
                     vc = v[i] + wp.cross(w[i], r) - wall_velocity[k]
                     vn = wp.dot(vc, n_in)
                     vt = vc - n_in * vn
                     fn, ft, hx, es, diss, el = hertz_mindlin(
-                        delta, vn, vt, n_in, hist_xi[h], hist_es[h], r_star, mass[i], dt, law
+                        delta, vn, vt, n_in, xi_old, es_old, r_star, mass[i], dt, law
                     )
-                    hist_xi[h] = hx
-                    hist_es[h] = es
-                    if law.radius_at_onset != 0:
-                        hist_rs[h] = r_star
                     fc = n_in * fn + ft
                     req = equivalent_radius[i]
                     mr, dr = rolling_torque(w[i], fn, r_star, 0.4 * mass[i] * req * req, dt, law)
@@ -145,21 +174,28 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
                     # work done on the particle by a moving wall (the dissipation above uses the relative
                     # velocity, so this closes the energy balance of a lifted tube or a pushed gate)
                     wsum = wsum + wp.dot(fc, wall_velocity[k]) * dt
-                    wall_normal_force[h] = fn
-                    wall_elastic[h] = el
-                    wall_contact[h] = wp.int8(1)
+                    if h >= 0:
+                        hist_xi[h] = hx
+                        hist_es[h] = es
+                        if law.radius_at_onset != 0:
+                            hist_rs[h] = r_star
+                        wall_normal_force[h] = fn
+                        wall_elastic[h] = el
                     any_touch = 1
-            if touching == 0 and wall_contact[h] != wp.int8(0):
-                # a contact just ended: clear its history and outputs. Entries whose flag is already 0 are clear
-                # (the flag is saved and restored with the histories: Solver._persistent_arrays), so most entries,
-                # far from their wall, cost a 1-byte read and no writes
-                hist_xi[h] = wp.vec3(0.0)
-                hist_es[h] = 0.0
-                if law.radius_at_onset != 0:
-                    hist_rs[h] = 0.0
-                wall_normal_force[h] = 0.0
-                wall_elastic[h] = 0.0
-                wall_contact[h] = wp.int8(0)
+            if touching == 0 and used > 0:
+                # a contact that just ended frees its slot, cleared (free slots are clear: the slot table is
+                # saved and restored with the histories, Solver._persistent_arrays)
+                for s_ in range(slots):
+                    hs = base + s_
+                    if int(slot_wall[hs]) == k + 1:
+                        hist_xi[hs] = wp.vec3(0.0)
+                        hist_es[hs] = 0.0
+                        if law.radius_at_onset != 0:
+                            hist_rs[hs] = 0.0
+                        wall_normal_force[hs] = 0.0
+                        wall_elastic[hs] = 0.0
+                        slot_wall[hs] = wp.int8(0)
+                        used = used - 1
         if any_touch != 0:
             # only this thread adds wall terms to particle i, and a particle touching no wall adds zeros
             wp.atomic_add(f, i, fsum)
@@ -182,12 +218,26 @@ def move_walls(
     wall_point[k] = wall_point[k] + wall_velocity[k] * dt
 
 
-class WallArrays:
-    """Device arrays of W plane walls and the per-(particle, wall) contact history (N * W entries)."""
+DEFAULT_WALL_SLOTS = 3
+"""Wall-contact slots per particle to start with (fewer where there are fewer walls): a particle in a box corner
+touches three walls at once."""
 
-    def __init__(self, walls, particle_count: int, device: str) -> None:
+
+class WallArrays:
+    """Device arrays of W walls, and each particle's wall contacts in ``slots`` slots (N * slots entries).
+
+    Slot ``s`` of particle ``i`` is entry ``i * slots + s``: ``slot_wall`` holds the index + 1 of the wall it is in
+    contact with (int8; 0: free), the tangential history and the outputs of that contact beside it. A contact
+    takes the first free slot when it starts and frees it (cleared) when it ends, so a particle needs as many
+    slots as walls it touches at once, not one per wall: 3 slots against 5-6 walls in a box save 50-75 bytes per
+    particle. With more walls touched than slots the kernel counts an overflow (:attr:`overflow`) and
+    :meth:`Solver.simulate` reruns the block with a slot more (:meth:`set_slots`); with ``slots = W`` none occurs.
+    """
+
+    def __init__(self, walls, particle_count: int, device: str, slots: int | None = None) -> None:
         self.device = device
         self.count = len(walls)
+        self.particle_count = int(particle_count)
         W = max(self.count, 1)
 
         def vec(name, default=(0.0, 0.0, 0.0)):
@@ -213,26 +263,93 @@ class WallArrays:
             dtype=float,
             device=device,
         )
-        n = particle_count * W
-        self.hist_xi = wp.zeros(n, dtype=wp.vec3, device=device)
-        self.hist_es = wp.zeros(n, dtype=float, device=device)
-        self._n = n
-        self.hist_rs = wp.zeros(0, dtype=float, device=device)
-        """Contact radius R* kept from each contact's onset (``Material.curvature_radius_update = "onset"``) [m],
-        shape (N * W,) under that rule (:meth:`set_onset_radius`), else empty (the kernel touches it only then)."""
-        self.contact = wp.zeros(n, dtype=wp.int8, device=device)
-        """1 where particle i touches wall k (entry ``i * W + k``), else 0; int8 (1 B per entry), shape (N * W,)."""
-        self.normal_force = wp.zeros(n, dtype=float, device=device)
-        self.elastic = wp.zeros(n, dtype=float, device=device)
+        if slots is None:
+            slots = min(W, DEFAULT_WALL_SLOTS)
+        if not 1 <= int(slots) <= 127:
+            raise ValueError(f"wall slots per particle must be in [1, 127], got {slots}")
+        self.slots = 0
+        """Wall-contact slots per particle (at most W are ever needed)."""
+        self._onset = False
+        self.overflow = wp.zeros(1, dtype=wp.int32, device=device)
+        """Wall contacts that found no free slot (int32, shape (1,); cumulative until :meth:`set_slots`)."""
         self.work = wp.zeros(particle_count, dtype=wp.float64, device=device)
         """Work done on each particle by moving walls since the start [J], float64, shape (N,)."""
+        self._allocate(int(slots))
         # a model without walls launches over a zero-length view so the kernel loop does nothing
         if self.count == 0:
             self.point = self.point[:0]
 
+    def _allocate(self, slots: int) -> None:
+        n = self.particle_count * slots
+        self.slots = slots
+        self._n = n
+        self.slot_wall = wp.zeros(n, dtype=wp.int8, device=self.device)
+        """Index + 1 of the wall in contact in each slot (entry ``i * slots + s``), 0 where free; int8, shape
+        (N * slots,)."""
+        self.hist_xi = wp.zeros(n, dtype=wp.vec3, device=self.device)
+        """Tangential spring of each slot's contact [m], shape (N * slots,)."""
+        self.hist_es = wp.zeros(n, dtype=float, device=self.device)
+        self.hist_rs = wp.zeros(n if self._onset else 0, dtype=float, device=self.device)
+        """Contact radius R* kept from each contact's onset (``Material.curvature_radius_update = "onset"``) [m],
+        shape (N * slots,) under that rule (:meth:`set_onset_radius`), else empty (the kernel touches it only
+        then)."""
+        self.normal_force = wp.zeros(n, dtype=float, device=self.device)
+        """Normal force of each slot's contact at the last evaluation [N], 0 where free; shape (N * slots,)."""
+        self.elastic = wp.zeros(n, dtype=float, device=self.device)
+        """Elastic energy of each slot's contact at the last evaluation [J], 0 where free; shape (N * slots,)."""
+
     def set_onset_radius(self, on: bool) -> None:
         """Allocate (``on``) or release ``hist_rs``, zeroed either way (host-side; recapture a graph after it)."""
+        self._onset = bool(on)
         self.hist_rs = wp.zeros(self._n if on else 0, dtype=float, device=self.device)
+
+    def set_slots(self, slots: int) -> None:
+        """Re-lay the slot arrays out with ``slots`` slots per particle, keeping every contact, and zero
+        :attr:`overflow` (host side, between blocks; recapture a graph after it).
+
+        Raises:
+            ValueError: fewer slots than some particle has contacts in use.
+        """
+        slots = int(slots)
+        if not 1 <= slots <= 127:
+            raise ValueError(f"wall slots per particle must be in [1, 127], got {slots}")
+        old = self.slots
+        n = self.particle_count
+        sw = self.slot_wall.numpy().reshape(n, old)
+        used = sw != 0
+        if slots < old and used.sum(axis=1).max(initial=0) > slots:
+            raise ValueError(f"cannot fit the wall contacts in {slots} slots per particle: some particle has more")
+        names = ["slot_wall", "hist_xi", "hist_es", "normal_force", "elastic"] + (["hist_rs"] if self._onset else [])
+        data = {nm: getattr(self, nm).numpy() for nm in names}
+        # each particle's contacts keep their order, packed to its first slots (free slots hold zeros)
+        keep = np.argsort(~used, axis=1, kind="stable")[:, : min(old, slots)]
+        rows = np.arange(n)[:, None]
+        self._allocate(slots)
+        for nm in names:
+            a = data[nm].reshape((n, old) + data[nm].shape[1:])
+            dst = np.zeros((n, slots) + a.shape[2:], dtype=a.dtype)
+            dst[:, : keep.shape[1]] = a[rows, keep]
+            getattr(self, nm).assign(dst.reshape((n * slots,) + a.shape[2:]))
+        self.overflow.zero_()
+
+    def overflowed(self) -> bool:
+        """Whether a wall contact found no free slot since the last :meth:`set_slots` (host sync)."""
+        return self.slots < self.count and int(self.overflow.numpy()[0]) > 0
+
+    def contact_matrix(self) -> np.ndarray:
+        """Which particle touches which wall at the last evaluation: bool, shape (N, W) (host copy)."""
+        return self.per_wall(np.ones(self._n, np.float32)) != 0
+
+    def per_wall(self, values) -> np.ndarray:
+        """A per-slot quantity (``normal_force``, ``elastic``; array or numpy, shape (N * slots,)) laid out per
+        wall: float64, shape (N, W), 0 where a particle does not touch the wall (host copy)."""
+        vals = values.numpy() if isinstance(values, wp.array) else np.asarray(values)
+        n, W = self.particle_count, max(self.count, 1)
+        sw = self.slot_wall.numpy().astype(np.int64).reshape(n, self.slots)
+        out = np.zeros((n, W), np.float64)
+        i, s = np.nonzero(sw)
+        out[i, sw[i, s] - 1] = vals.reshape(n, self.slots)[i, s]
+        return out[:, : self.count]
 
 
 def launch_wall_forces(kernel, model, state, walls: WallArrays, law: ContactLaw, dt: float) -> None:
@@ -262,11 +379,21 @@ def launch_wall_forces(kernel, model, state, walls: WallArrays, law: ContactLaw,
             walls.radius,
             law,
             float(dt),
+            walls.slots,
             walls.hist_xi,
             walls.hist_es,
             walls.hist_rs,
         ],
-        outputs=[state.f, state.t, state.dissipated, walls.contact, walls.normal_force, walls.elastic, walls.work],
+        outputs=[
+            state.f,
+            state.t,
+            state.dissipated,
+            walls.slot_wall,
+            walls.normal_force,
+            walls.elastic,
+            walls.work,
+            walls.overflow,
+        ],
         device=model.device,
     )
 

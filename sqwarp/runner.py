@@ -119,8 +119,8 @@ def _sample(solver, state, model, semi_min: np.ndarray, diag0: tuple[int, int]) 
     fn = c.normal_force.numpy()[:cnt][touching]
     ov = c.overlap.numpy()[:cnt][touching]
     el = float(np.sum(solver.pair_elastic_energy().numpy()[:cnt][touching], dtype=np.float64))
-    wall_c = solver.walls.contact.numpy()
-    el += float(np.sum(solver.walls.elastic.numpy()[wall_c == 1], dtype=np.float64))
+    wall_c = solver.walls.slot_wall.numpy() != 0
+    el += float(np.sum(solver.walls.elastic.numpy()[wall_c], dtype=np.float64))
     n = model.particle_count
     K = int(touching.sum())
     pairs = np.stack([pi, pj], axis=1) if K else np.zeros((0, 2), np.int64)
@@ -266,6 +266,8 @@ def run(
         model, state, solver = _build_collapse(
             cfg, device, x, arrays["q"], arrays["v"], arrays["w"], capacity=int(meta["capacity"])
         )
+        if "wall_slots" in meta and int(meta["wall_slots"]) != solver.walls.slots:
+            solver.walls.set_slots(int(meta["wall_slots"]))  # as many wall-contact slots as the run had grown to
         persistent = solver._persistent_arrays(state)
         names = meta["persistent_names"]
         saved = [arrays.get(name) for name in names]
@@ -411,6 +413,7 @@ def run(
             "time": state.time,
             "step": step,
             "capacity": solver.pairs.capacity,
+            "wall_slots": solver.walls.slots,
             "persistent_names": names,
             "narrow_failures": solver.diagnostics.narrow_failures,
             "narrow_fallbacks": solver.diagnostics.narrow_fallbacks,

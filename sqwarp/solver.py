@@ -66,6 +66,8 @@ class Diagnostics:
     """Contacts whose narrow phase did not converge after the fallback (summed over steps)."""
     narrow_fallbacks: int = 0
     """Pair solves that needed the homotopy fallback (summed over steps)."""
+    wall_slot_grows: int = 0
+    """Blocks rerun with one more wall-contact slot per particle (a particle touched more walls than slots)."""
     common_normal_unconverged: int = 0
     """Contacts whose common-normal refinement (``NarrowphaseSettings.common_normal``) stopped short of its
     tolerance and kept its last iterate (summed over steps)."""
@@ -167,6 +169,9 @@ class Solver:
             ``ACTIVE_BLOCK_DIM``, 128); ``contact_max_registers``: their register cap per thread (CUDA
             ``__maxnreg__``; default None, the compiler's choice). Launch tuning only: the results do not
             depend on them.
+        wall_slots: wall-contact slots per particle to start with (default: 3, or the number of walls if fewer;
+            :class:`WallArrays`). A block in which some particle touched more walls at once is rerun with a slot
+            more (``diagnostics.wall_slot_grows``), so the results do not depend on it.
     """
 
     def __init__(
@@ -190,6 +195,7 @@ class Solver:
         defer_fallback: bool = True,
         contact_block_dim: int | None = None,
         contact_max_registers: int | None = None,
+        wall_slots: int | None = None,
     ) -> None:
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive finite time step [s], got {dt}")
@@ -219,7 +225,7 @@ class Solver:
         self.fused = bool(fused)
         self.pairs = self._new_pairs(cap)
         self.contacts = ContactData(cap, self.device, geometry=not self.fused)
-        self.walls = WallArrays(model.walls, n, self.device)
+        self.walls = WallArrays(model.walls, n, self.device, slots=wall_slots)
         self.check_interval = int(check_interval)
         is_cuda = wp.get_device(self.device).is_cuda
         self.use_graph = is_cuda if use_graph is None else (bool(use_graph) and is_cuda)
@@ -418,15 +424,16 @@ class Solver:
         p, c, w = self.pairs, self.contacts, self.walls
         arrs = [state.x, state.x_res, state.q, state.v, state.w, state.f, state.t, state.dissipated]
         arrs += [getattr(c, name) for name in c.persistent_names()]
-        # the wall contact flags with the histories: the wall kernel clears an entry only where its flag is set
-        arrs += [w.point, w.velocity, w.active, w.hist_xi, w.hist_es, w.hist_rs, w.contact, w.work]
+        # the wall slot table with the histories: the wall kernel clears a slot only when its contact ends
+        arrs += [w.point, w.velocity, w.active, w.hist_xi, w.hist_es, w.hist_rs, w.slot_wall, w.work]
         arrs += p.persistent_arrays()
         return arrs
 
     def _snapshot(self, state: State) -> tuple[list[wp.array], list[wp.array]]:
         # block-start copies for rollback; buffers are allocated once per (state, capacity)
         arrs = self._persistent_arrays(state)
-        key = (id(state), self.pairs.capacity, self._radius_at_onset)  # hist_rs exists under the onset rule only
+        # hist_rs exists under the onset rule only
+        key = (id(state), self.pairs.capacity, self._radius_at_onset, self.walls.slots)
         if getattr(self, "_snap_key", None) != key:
             if self.snapshot == "host" and wp.get_device(self.device).is_cuda:
                 self._snap = [wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=True) for a in arrs]
@@ -568,14 +575,22 @@ class Solver:
                 device=self.device,
             )
             bad = int(self._bad.numpy()[0])
-            if self.pairs.overflowed() and not bad:
-                # pairs were dropped during the block: restore its start, grow, and run it again
+            pairs_over = self.pairs.overflowed()
+            walls_over = self.walls.overflowed()
+            if (pairs_over or walls_over) and not bad:
+                # pairs were dropped, or a wall contact found no slot, during the block: restore its start, make
+                # room, and run it again
                 for a, s in zip(arrs, snap):
                     wp.copy(a, s)
                 self.contacts.stats.assign(stats0)
                 self.diagnostics.rollbacks += 1
-                self._grow()
-                self.rebuild_pairs(state)
+                if walls_over:
+                    self.walls.set_slots(self.walls.slots + 1)
+                    self.diagnostics.wall_slot_grows += 1
+                    self._graph = None
+                if pairs_over:
+                    self._grow()
+                    self.rebuild_pairs(state)
                 continue
             if bad:
                 for a, s in zip(arrs, snap):

@@ -217,7 +217,7 @@ def test_cube_drop_on_edge_or_corner_ends_face_down(device, pose):
     lo, hi, _ = rest_overlap_bounds(model, st, weight, e)
     tol = 8.0 * ulp(h)
     assert lo - tol <= delta <= hi + tol, (delta, lo, hi)
-    assert solver.walls.contact.numpy()[0] == 1
+    assert solver.walls.contact_matrix()[0, 0]
     assert solver.diagnostics.narrow_failures == 0
 
 

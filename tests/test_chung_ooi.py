@@ -49,7 +49,7 @@ def _track(solver: Solver, state: State, steps: int, source: str):
             x = state.x.numpy()[0]
             R = solver.model.shapes[0].c
             ov[k] = max(R - x[2], 0.0)
-            fn[k] = solver.walls.normal_force.numpy()[0]
+            fn[k] = solver.walls.per_wall(solver.walls.normal_force)[0, 0]
     return ov, fn
 
 

@@ -293,3 +293,27 @@ def test_tiny_tube_collapse(tmp_path, device):
     lift = s["time"] <= cfg["tube"]["height"] / cfg["tube"]["lift_speed"] + 1e-9
     assert s["wall_work"][lift][-1] > 0.05 * E_p0
     assert np.max(np.abs(total[lift] - total[0])) < 1e-2 * E_p0
+
+
+def test_resume_keeps_grown_wall_slots(tiny_run, tmp_path, device, monkeypatch):
+    """Wall-contact slots through a checkpoint: the run starts with one slot per particle, so the slots grow as
+    particles touch more walls at once (each growth reruns its block; the deposited column's corner particles
+    touch three), and it is killed after its third checkpoint; the resumed run, made to start with five slots,
+    takes the checkpoint's three. The slots change no arithmetic, only where histories are stored, so the run
+    ends bitwise in the state of the uninterrupted run with the default slots (as
+    ``test_resume_reproduces_uninterrupted``)."""
+    import sqwarp.kernels.walls as walls_module
+
+    from sqwarp.io.h5 import read_checkpoint
+
+    out = tmp_path / "killed"
+    monkeypatch.setattr(walls_module, "DEFAULT_WALL_SLOTS", 1)
+    with pytest.raises(RunAborted):
+        run(_tiny(device), out=out, device=device, progress=False, abort_after_checkpoints=3)
+    _, meta = read_checkpoint(out / "checkpoint.h5")
+    assert int(meta["wall_slots"]) == 3
+    monkeypatch.setattr(walls_module, "DEFAULT_WALL_SLOTS", 5)
+    res = run(_tiny(device), out=out, device=device, progress=False, resume=True)
+    with h5py.File(tiny_run.out / "result.h5", "r") as a, h5py.File(res.out / "result.h5", "r") as b:
+        for k in ("position", "quaternion", "velocity", "angular_velocity"):
+            assert np.array_equal(a["frames"][k][-1], b["frames"][k][-1]), k

@@ -53,7 +53,7 @@ def test_onset_radius_history_allocated_carried_and_released(device):
     pair-list event: the overflowing run of the test above under ``curvature_radius_update = "onset"`` rolls back,
     grows and reruns, and must equal the run with a large capacity (bit for bit on the CPU, float32 round-off
     growth elsewhere, as above), with kept radii actually stored. Switching the rule off releases the array (4
-    bytes per slot and per particle-wall entry, by the solver's own memory report) and the run goes on."""
+    bytes per pair-list slot and per wall-contact slot, by the solver's own memory report) and the run goes on."""
     from dataclasses import replace
 
     runs = []
@@ -72,14 +72,14 @@ def test_onset_radius_history_allocated_carried_and_released(device):
         assert np.abs(a - b).max() < 1e-5
     assert small.contacts.hist_rs.shape[0] == small.pairs.capacity
     assert np.count_nonzero(small.contacts.hist_rs.numpy()) > 0
-    assert small.walls.hist_rs.shape[0] == model.particle_count * len(model.walls)
+    assert small.walls.hist_rs.shape[0] == model.particle_count * small.walls.slots
     before = small.memory_report(st)
     model.material = replace(model.material, curvature_radius_update="step")
     small.update_material()
     after = small.memory_report(st)
     assert small.contacts.hist_rs.shape[0] == 0 and small.walls.hist_rs.shape[0] == 0
     assert before["contacts"] - after["contacts"] == 4 * small.pairs.capacity
-    assert before["walls"] - after["walls"] == 4 * model.particle_count * len(model.walls)
+    assert before["walls"] - after["walls"] == 4 * model.particle_count * small.walls.slots
     small.simulate(st, 200)
     assert np.isfinite(st.x.numpy()).all()
 
