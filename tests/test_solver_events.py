@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import warp as wp
 
 from sqwarp.model import Material, Model
 from sqwarp.scene.packing import box_walls, lattice_pack
@@ -278,10 +279,12 @@ def test_deferred_fallback_equals_inline_fallback(device, bed):
     fallback (at least 5 deferred pairs and 5 not deferred are required). Per slot the deferred pass runs the very
     function the inline stage runs, from the same slot data (the direct pass writes nothing for a pair it
     defers): status, overlap, warm starts and flags, tangential history, normal force, elastic energy and the
-    failure and fallback counters must be equal bit for bit on the CPU. On CUDA each kernel is compiled on its
-    own, and the compiler may contract a multiply-add differently in another kernel: the statuses, flags and
-    counters must still be equal, the float results equal to well within the solve's tolerance (``tol`` 2e-5 on
-    the normal's angle; rtol 1e-4 of the value). The per-particle sums of forces and torques differ only in the
+    failure and fallback counters must be equal bit for bit. On CUDA each kernel is compiled on its own, and with
+    floating-point contraction the compiler may fuse a multiply-add in one kernel and not in another: a
+    difference of round-off, which a blocky body's curvature amplifies (measured on an H100: overlaps 5e-5 and
+    normal forces 5e-4 apart, the latter through the curvature radius at the deepest point), so this evaluation's
+    kernels are compiled there without contraction (module option ``fuse_fp``), and the same function from the
+    same data gives the same bits. The per-particle sums of forces and torques differ only in the
     order of their terms (a deferred pair's are added last; on CUDA the atomics' order varies anyway): for k
     terms of float32 the two orders differ by at most 2 k u sum |term| (u = 2^-24), each force term bounded by
     (1 + mu) |F_n| and each torque term by that times the body's bounding radius (on CUDA plus the terms' own
@@ -298,12 +301,18 @@ def test_deferred_fallback_equals_inline_fallback(device, bed):
     saved = {k: getattr(c, k).numpy().copy() for k in names + ("stats",)}
     saved["warm_flag"][:] = 0
     runs = {}
+    fuse: dict = {}  # modules compiled without contraction here, and their option before
     for variant, compact, defer in (("deferred", True, True), ("inline", True, False), ("fused", False, False)):
         for k, a in saved.items():
             getattr(c, k).assign(a)
         for a in (st.f, st.t, st.dissipated):
             a.zero_()
         solver.set_narrowphase_settings(settings, compact=compact, defer_fallback=defer)
+        if device != "cpu":
+            kernels = [k for k in (solver._compact_kernels or ()) + (solver._contact_kernel,) if k is not None]
+            for kern in kernels:
+                fuse[kern.module] = kern.module.options["fuse_fp"]
+                wp.set_module_options({"fuse_fp": False}, kern.module)
         solver._pair_contacts(st, solver.dt)
         deferred = listed = 0
         if compact:
@@ -311,22 +320,18 @@ def test_deferred_fallback_equals_inline_fallback(device, bed):
             deferred = int(np.count_nonzero(solver.pairs.scratch.numpy()[:listed] < 0))
         runs[variant] = ({k: getattr(c, k).numpy().copy() for k in names + ("stats",)}, st.f.numpy(), st.t.numpy())
         runs[variant] += ((deferred, listed),)
+    for module, option in fuse.items():
+        wp.set_module_options({"fuse_fp": option}, module)
     n = int(solver.pairs.pair_count.numpy()[0])
     ref, f_ref, t_ref, _ = runs["fused"]
     (deferred, listed), (inline_deferred, _) = runs["deferred"][3], runs["inline"][3]
     assert deferred >= 5 and listed - deferred >= 5 and inline_deferred == 0, (deferred, listed)
     assert ref["stats"][1] > saved["stats"][1]  # fallbacks ran
-    exact = device == "cpu"
+    exact = device == "cpu"  # the per-particle sums: one thread adds in list order on the CPU only
     for variant in ("deferred", "inline"):
         arrs, f, t, _ = runs[variant]
         for k in names:
-            a, b = arrs[k][:n], ref[k][:n]
-            if exact or a.dtype.kind == "i":
-                assert np.array_equal(a, b), (variant, k)
-            else:
-                # warm starts: octahedral coordinates in [-1, 1]; lengths, forces, energies: relative
-                atol = 1e-4 if k.startswith("warm") else 1e-12
-                assert np.allclose(a, b, rtol=1e-4, atol=atol), (variant, k, np.abs(a - b).max())
+            assert np.array_equal(arrs[k][:n], ref[k][:n]), (variant, k)
         assert np.array_equal(arrs["stats"], ref["stats"]), variant
         # the bound on reordered float32 sums, per particle
         touching = ref["status"][:n] == 1
