@@ -120,8 +120,8 @@ case "$1" in
     end=$(( $(date +%s) + ${BUDGET:-540} ))
     L="$OUT/bench_cull.log"
     : > "$L"
-    for args in "--n 1000000 --shapes A3-B2 --steps 200 --settle-steps 15000 --compare ${CMP:-nodefer b256 r128 r96 nocompact neither} --profile 50 --baseline .gpu/example_dem.py" \
-                "--n 1000000 --shapes A1-B5 --steps 200 --settle-steps 15000 --compare ${CMP:-nodefer b256 r128 r96 nocompact neither} --profile 50" \
+    for args in "--n 1000000 --shapes A3-B2 --steps 200 --settle-steps 15000 --compare ${CMP:-nocap nodefer b256 r96 nocompact neither} --profile 50 --baseline .gpu/example_dem.py" \
+                "--n 1000000 --shapes A1-B5 --steps 200 --settle-steps 15000 --compare ${CMP:-nocap nodefer b256 r96 nocompact neither} --profile 50" \
                 "--n 1000000 --shapes A1-B2 --steps 200 --settle-steps 6000"; do
       left=$(( end - $(date +%s) ))
       [ $left -le 10 ] && { echo "out of time before: $args" | tee -a "$L"; break; }

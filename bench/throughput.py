@@ -187,16 +187,18 @@ def run_case(
 
 
 # --compare variants of the contact stage, each what it changes from the default: the separating-axis cull, the
-# compacted stage, its deferred fallback, the CUDA block size and register cap of its solve kernels ("nodefer":
-# fallback inline, 256-thread blocks, session 7's stage but for the reload of the pair's data after the solves;
-# "neither": the fused kernel without the cull, session 6's stage)
-_DEFAULT_STAGE = {"cull": True, "compact": True, "defer": True, "block_dim": ACTIVE_BLOCK_DIM, "max_registers": None}
+# compacted stage, its deferred fallback, the CUDA block size and register cap of its solve kernels ("nocap": the
+# compiler's register choice, the default of sessions 8-9; "nodefer": fallback inline, 256-thread blocks, no cap,
+# session 7's stage but for the reload of the pair's data after the solves; "neither": the fused kernel without
+# the cull, session 6's stage)
+_DEFAULT_STAGE = {"cull": True, "compact": True, "defer": True, "block_dim": ACTIVE_BLOCK_DIM, "max_registers": "auto"}
 VARIANTS = {
     "default": {},
     "nocull": {"cull": False},
     "nocompact": {"compact": False},
     "neither": {"cull": False, "compact": False},
-    "nodefer": {"defer": False, "block_dim": 256},
+    "nodefer": {"defer": False, "block_dim": 256, "max_registers": None},
+    "nocap": {"max_registers": None},
     "b256": {"block_dim": 256},
     "b64": {"block_dim": 64},
     "r128": {"max_registers": 128},
@@ -222,19 +224,21 @@ def time_steps(tag: str, model, state, solver, steps: int, mem0: int | None, pro
     status = solver.contacts.status.numpy()
     count = int(min(solver.pairs.pair_count.numpy()[0], solver.pairs.capacity))
     contact = status[:count] == 1
-    # iterations per pair from the full narrow-phase output (the fused kernel does not store them); evaluated
-    # after the timing and without changing the run
-    geo = solver.contact_geometry(state)
-    iters, flags = geo.iterations_numpy()[:count], geo.flags_numpy()[:count]
-    st1 = solver.contacts.stats.numpy()
-    solves = max(1, int(contact.sum()) * steps)
     # device memory held by this case: the mempool's current use after the timed steps minus its use before the
     # case was built (everything is pre-allocated, so this is the steady footprint; the pool's high-water mark is
-    # process-wide and would include earlier cases and the baseline)
+    # process-wide and would include earlier cases and the baseline). Taken before the diagnostic geometry below,
+    # which allocates 94 B per list slot for its output (counted in session 10's GPU figures by mistake)
     mem = None
     if mem0 is not None:
         wp.synchronize_device(device)
         mem = int(wp.get_mempool_used_mem_current(dev)) - mem0
+    # iterations per pair from the full narrow-phase output (the fused kernel does not store them); evaluated
+    # after the timing and without changing the run
+    geo = solver.contact_geometry(state)
+    iters, flags = geo.iterations_numpy()[:count], geo.flags_numpy()[:count]
+    del geo
+    st1 = solver.contacts.stats.numpy()
+    solves = max(1, int(contact.sum()) * steps)
     parts = solver.memory_report(state)
     prof = profile(solver, state, profile_steps) if profile_steps and dev.is_cuda else None
     return {

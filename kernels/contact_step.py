@@ -231,6 +231,14 @@ _ACTIVE: dict = {}
 # nothing else depends on the block size.
 ACTIVE_BLOCK_DIM = 128
 
+# Register cap of those kernels where they are specialised for one exponent class in float32 (``Solver``'s
+# ``contact_max_registers="auto"``). Measured on an H100 (session 10, settled 1e6 beds, same bed back to back): 128
+# registers (16 resident warps per SM; ptxas then spills 56-80 B per thread) against the compiler's 146/144 (12
+# warps): the direct-solve kernel 1,560 -> 1,207 us per step for A3-B2, 1,829 -> 1,258 us for A1-B5; 1.10x and
+# 1.23x per step. Mixed exponents (176 uncapped) and the float64 narrow phase (230) would spill more under it and
+# were not measured, so they keep the compiler's choice.
+ACTIVE_MAX_REGISTERS = 128
+
 
 def _make_active_kernel(slot_step, mode: str, block_dim: int, max_registers: int | None):
     """Kernel over the compacted stage's list of active slots (cached). ``mode``: ``"all"`` runs ``slot_step``

@@ -35,6 +35,7 @@ from sqwarp.kernels.contact_force import (
 )
 from sqwarp.kernels.contact_step import (
     ACTIVE_BLOCK_DIM,
+    ACTIVE_MAX_REGISTERS,
     launch_compacted_contact_step,
     launch_contact_step,
     make_compacted_contact_kernels,
@@ -167,8 +168,9 @@ class Solver:
             registers, so more warps resident (``make_compacted_contact_kernels``, ``bench/cuda_codegen.py``).
         contact_block_dim: CUDA threads per block of the compacted stage's solve kernels (default
             ``ACTIVE_BLOCK_DIM``, 128); ``contact_max_registers``: their register cap per thread (CUDA
-            ``__maxnreg__``; default None, the compiler's choice). Launch tuning only: the results do not
-            depend on them.
+            ``__maxnreg__``; None: the compiler's choice; default ``"auto"``: ``ACTIVE_MAX_REGISTERS``, 128,
+            for one exponent class with the float32 narrow phase, measured 1.1-1.2x faster per step on an H100,
+            else None). Launch tuning only: the results do not depend on them.
         wall_slots: wall-contact slots per particle to start with (default: 3, or the number of walls if fewer;
             :class:`WallArrays`). A block in which some particle touched more walls at once is rerun with a slot
             more (``diagnostics.wall_slot_grows``), so the results do not depend on it.
@@ -194,7 +196,7 @@ class Solver:
         compact: bool = True,
         defer_fallback: bool = True,
         contact_block_dim: int | None = None,
-        contact_max_registers: int | None = None,
+        contact_max_registers: int | None | str = "auto",
         wall_slots: int | None = None,
     ) -> None:
         if not (dt > 0.0 and math.isfinite(dt)):
@@ -240,7 +242,8 @@ class Solver:
         self.defer_fallback = bool(defer_fallback)
         """Whether the compacted stage defers failed direct solves to a fallback pass (``defer_fallback``)."""
         self.contact_block_dim, self.contact_max_registers = _launch_tuning(
-            ACTIVE_BLOCK_DIM if contact_block_dim is None else contact_block_dim, contact_max_registers
+            ACTIVE_BLOCK_DIM if contact_block_dim is None else contact_block_dim,
+            self._auto_registers(model, precision) if contact_max_registers == "auto" else contact_max_registers,
         )
         self._active_count = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._graph = None
@@ -304,12 +307,15 @@ class Solver:
         """Use other narrow-phase settings from the next step on (host side, between blocks; e.g. to compare
         variants on one bed); ``compact``, ``defer_fallback``, ``contact_block_dim`` switch the compacted contact
         stage, its deferred fallback and its block size where not None, ``contact_max_registers`` its register
-        cap where not ``"keep"`` (see the constructor). The contact geometry mode follows
+        cap where not ``"keep"`` (``"auto"``, an int or None, as in the constructor). The contact geometry mode follows
         ``settings.common_normal``; the warm starts and histories are kept. Invalidates a captured graph."""
         # validated first, so that a bad value changes nothing
+        if contact_max_registers == "keep":
+            contact_max_registers = self.contact_max_registers
+        elif contact_max_registers == "auto":
+            contact_max_registers = self._auto_registers(self.model, self.precision)
         block_dim, max_registers = _launch_tuning(
-            self.contact_block_dim if contact_block_dim is None else contact_block_dim,
-            self.contact_max_registers if contact_max_registers == "keep" else contact_max_registers,
+            self.contact_block_dim if contact_block_dim is None else contact_block_dim, contact_max_registers
         )
         self.settings = settings
         """The narrow-phase settings in use."""
@@ -340,6 +346,11 @@ class Solver:
             else None
         )
         self._graph = None
+
+    @staticmethod
+    def _auto_registers(model: Model, precision: str) -> int | None:
+        # the measured cap where it was measured: kernels specialised for one exponent class, float32 solves
+        return ACTIVE_MAX_REGISTERS if model.exponent_class is not None and precision == "float32" else None
 
     def set_wall_active(self, index: int, active: bool) -> None:
         """Switch a wall on or off (host side, between blocks): the gate is removed this way."""
@@ -621,6 +632,9 @@ def _launch_tuning(block_dim: int, max_registers: int | None) -> tuple[int, int 
     """Validated CUDA launch options of the compacted stage's solve kernels (``Solver``)."""
     if int(block_dim) not in (32, 64, 128, 256, 512, 1024):
         raise ValueError(f"contact_block_dim must be a power of two in [32, 1024], got {block_dim}")
+    is_int = isinstance(max_registers, (int, np.integer)) and not isinstance(max_registers, bool)
+    if max_registers is not None and not is_int:
+        raise ValueError(f"contact_max_registers must be an int in [32, 255], None or 'auto', got {max_registers!r}")
     if max_registers is not None and not 32 <= int(max_registers) <= 255:
         raise ValueError(f"contact_max_registers must be in [32, 255] or None, got {max_registers}")
     return int(block_dim), None if max_registers is None else int(max_registers)

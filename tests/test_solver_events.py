@@ -348,12 +348,19 @@ def test_deferred_fallback_equals_inline_fallback(device, bed):
 def test_contact_stage_launch_options_validated(device):
     """Bad launch options of the compacted stage stop at once with the option named (interfaces.md, bad input),
     from the constructor and from ``set_narrowphase_settings``, and leave the solver's options as they were; valid
-    ones are kept, ``"keep"`` keeps the register cap and None clears it."""
+    ones are kept, ``"keep"`` keeps the register cap and None clears it. The default, ``"auto"``, is the measured
+    cap ``ACTIVE_MAX_REGISTERS`` for one exponent class with float32 solves and None otherwise."""
+    from sqwarp.kernels.contact_step import ACTIVE_MAX_REGISTERS
+
     model, _ = _pack(device)
     with pytest.raises(ValueError, match="contact_block_dim"):
         Solver(model, 1e-5, contact_block_dim=100)
-    with pytest.raises(ValueError, match="contact_max_registers"):
-        Solver(model, 1e-5, contact_max_registers=300)
+    for bad in (300, "fast", 128.0):
+        with pytest.raises(ValueError, match="contact_max_registers"):
+            Solver(model, 1e-5, contact_max_registers=bad)
+    assert model.exponent_class is not None
+    assert Solver(model, 1e-5).contact_max_registers == ACTIVE_MAX_REGISTERS == 128
+    assert Solver(model, 1e-5, precision="float64").contact_max_registers is None
     solver = Solver(model, 1e-5, contact_block_dim=64, contact_max_registers=128)
     assert (solver.contact_block_dim, solver.contact_max_registers) == (64, 128)
     with pytest.raises(ValueError, match="contact_block_dim"):
@@ -363,6 +370,8 @@ def test_contact_stage_launch_options_validated(device):
     assert (solver.contact_block_dim, solver.contact_max_registers) == (256, 128)
     solver.set_narrowphase_settings(solver.settings, contact_max_registers=None)
     assert solver.contact_max_registers is None and solver.compact and solver._compact_kernels[2] is not None
+    solver.set_narrowphase_settings(solver.settings, contact_max_registers="auto")
+    assert solver.contact_max_registers == ACTIVE_MAX_REGISTERS
 
 
 def _elongated_bed(device: str, x=None, q=None, v=None, w=None):
