@@ -287,8 +287,8 @@ def test_deferred_fallback_equals_inline_fallback(device, bed):
     same data gives the same bits. The per-particle sums of forces and torques differ only in the
     order of their terms (a deferred pair's are added last; on CUDA the atomics' order varies anyway): for k
     terms of float32 the two orders differ by at most 2 k u sum |term| (u = 2^-24), each force term bounded by
-    (1 + mu) |F_n| and each torque term by that times the body's bounding radius (on CUDA plus the terms' own
-    rtol 1e-4)."""
+    (1 + mu) |F_n| and each torque term by that times the body's bounding radius (the terms themselves are
+    equal, as the per-slot arrays are)."""
     from dataclasses import replace
 
     model, st = _elongated_bed(device) if bed == "elongated" else _pack(device)
@@ -301,33 +301,35 @@ def test_deferred_fallback_equals_inline_fallback(device, bed):
     saved = {k: getattr(c, k).numpy().copy() for k in names + ("stats",)}
     saved["warm_flag"][:] = 0
     runs = {}
-    fuse: dict = {}  # modules compiled without contraction here, and their option before
-    for variant, compact, defer in (("deferred", True, True), ("inline", True, False), ("fused", False, False)):
-        for k, a in saved.items():
-            getattr(c, k).assign(a)
-        for a in (st.f, st.t, st.dissipated):
-            a.zero_()
-        solver.set_narrowphase_settings(settings, compact=compact, defer_fallback=defer)
-        if device != "cpu":
-            kernels = [k for k in (solver._compact_kernels or ()) + (solver._contact_kernel,) if k is not None]
-            for kern in kernels:
-                fuse[kern.module] = kern.module.options["fuse_fp"]
-                wp.set_module_options({"fuse_fp": False}, kern.module)
-        solver._pair_contacts(st, solver.dt)
-        deferred = listed = 0
-        if compact:
-            listed = int(solver._active_count.numpy()[0])
-            deferred = int(np.count_nonzero(solver.pairs.scratch.numpy()[:listed] < 0))
-        runs[variant] = ({k: getattr(c, k).numpy().copy() for k in names + ("stats",)}, st.f.numpy(), st.t.numpy())
-        runs[variant] += ((deferred, listed),)
-    for module, option in fuse.items():
-        wp.set_module_options({"fuse_fp": option}, module)
+    fuse: dict = {}  # modules compiled without contraction here, and their option before the first change
+    try:
+        for variant, compact, defer in (("deferred", True, True), ("inline", True, False), ("fused", False, False)):
+            for k, a in saved.items():
+                getattr(c, k).assign(a)
+            for a in (st.f, st.t, st.dissipated):
+                a.zero_()
+            solver.set_narrowphase_settings(settings, compact=compact, defer_fallback=defer)
+            if device != "cpu":
+                kernels = [k for k in (solver._compact_kernels or ()) + (solver._contact_kernel,) if k is not None]
+                for kern in kernels:
+                    fuse.setdefault(kern.module, kern.module.options["fuse_fp"])
+                    wp.set_module_options({"fuse_fp": False}, kern.module)
+            solver._pair_contacts(st, solver.dt)
+            deferred = listed = 0
+            if compact:
+                listed = int(solver._active_count.numpy()[0])
+                deferred = int(np.count_nonzero(solver.pairs.scratch.numpy()[:listed] < 0))
+            arrays = {k: getattr(c, k).numpy().copy() for k in names + ("stats",)}
+            runs[variant] = (arrays, st.f.numpy(), st.t.numpy(), (deferred, listed))
+    finally:
+        # other tests in this process compile these modules as the solver does
+        for module, option in fuse.items():
+            wp.set_module_options({"fuse_fp": option}, module)
     n = int(solver.pairs.pair_count.numpy()[0])
     ref, f_ref, t_ref, _ = runs["fused"]
     (deferred, listed), (inline_deferred, _) = runs["deferred"][3], runs["inline"][3]
     assert deferred >= 5 and listed - deferred >= 5 and inline_deferred == 0, (deferred, listed)
     assert ref["stats"][1] > saved["stats"][1]  # fallbacks ran
-    exact = device == "cpu"  # the per-particle sums: one thread adds in list order on the CPU only
     for variant in ("deferred", "inline"):
         arrs, f, t, _ = runs[variant]
         for k in names:
@@ -339,7 +341,7 @@ def test_deferred_fallback_equals_inline_fallback(device, bed):
         term = (1.0 + model.material.friction) * np.abs(ref["normal_force"][:n][touching]).astype(np.float64)
         k_terms = np.bincount(i, minlength=model.particle_count) + np.bincount(j, minlength=model.particle_count)
         sum_terms = np.bincount(i, term, model.particle_count) + np.bincount(j, term, model.particle_count)
-        bound_f = (2.0 * k_terms * 2.0**-24 + (0.0 if exact else 1e-4)) * sum_terms + 1e-30
+        bound_f = 2.0 * k_terms * 2.0**-24 * sum_terms + 1e-30
         bound_t = bound_f * model.bounding_radius.numpy()
         assert np.all(np.abs(f - f_ref).max(axis=1) <= bound_f), variant
         assert np.all(np.abs(t - t_ref).max(axis=1) <= bound_t), variant
