@@ -7,6 +7,12 @@ the deposit, the largest connected component of the contact network, falls below
 column's initial potential energy. Particles that detached from the front (isolated spheres roll for ever on a
 frictional floor without rolling resistance) are not part of the deposit and do not keep the run going. Otherwise
 the run ends at ``time.end_time``.
+
+Resume (``resume=True``, ``sqwarp run --resume``) is exact: a run directory is in one of the states of
+:func:`run_state`; a finished run (``summary.json``) is returned as it is, untouched; a partial run (a checkpoint, no
+summary) continues from its last checkpoint and ends bitwise in the state of the uninterrupted run (CPU, or CUDA in
+deterministic mode); a missing or empty directory, or one without a checkpoint, is an error, and so is a config that
+differs from the run's own (:class:`ConfigMismatchError`, raised before anything is written).
 """
 
 from __future__ import annotations
@@ -16,10 +22,13 @@ import math
 import os
 import shutil
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import tomllib
 
 from sqwarp.config import Config, ConfigError, column_shape, load_config, particle_shapes
 
@@ -47,16 +56,35 @@ class RunAborted(RuntimeError):
 
 
 class RunDirError(ValueError):
-    """The output directory exists and is not empty (and neither resume nor overwrite was asked for)."""
+    """The run directory cannot be used as asked: it exists and is not empty (and neither resume nor overwrite was
+    asked for), there is nothing to resume in it, or resume and overwrite were both asked for."""
+
+
+class ConfigMismatchError(RunDirError):
+    """``--resume`` with a config that differs from the run's own (compared resolved, defaults filled in).
+
+    Attributes:
+        source: the file the run's own config was read from (checkpoint.h5, summary.json or result.h5).
+        differences: ``(dotted key, run's value, given value)`` for every key that differs (None: not set).
+    """
+
+    def __init__(self, source: Path, differences: list[tuple[str, Any, Any]]) -> None:
+        self.source = Path(source)
+        self.differences = list(differences)
+        diff = "; ".join(f"{k}: {_fmt_value(a)} (run) != {_fmt_value(b)} (given)" for k, a, b in self.differences)
+        super().__init__(f"--resume: the config differs from the run's own ({self.source}) in {diff}")
 
 
 @dataclass
 class RunResult:
-    """What :func:`run` returns: the run directory, the summary dict and the final metrics."""
+    """What :func:`run` returns: the run directory, the summary dict and the final metrics.
+    ``already_finished``: the run directory was finished already (resume of a finished run; nothing was run or
+    written, ``summary`` is the existing ``summary.json``)."""
 
     out: Path
     summary: dict
     metrics: dict
+    already_finished: bool = False
 
 
 def default_device() -> str:
@@ -68,20 +96,176 @@ def default_device() -> str:
     return "cuda:0" if wp.is_cuda_available() else "cpu"
 
 
+#: The states of a run directory (:func:`run_state`).
+RUN_STATES = ("missing", "finished", "partial", "incomplete")
+
+
+def run_state(out: str | Path) -> str:
+    """The state of a run directory, one of :data:`RUN_STATES`:
+
+    - ``"missing"``: no such directory, or an empty one (nothing to resume);
+    - ``"finished"``: it has ``summary.json`` (written atomically as the very last step of a run);
+    - ``"partial"``: it has ``checkpoint.h5`` but no summary (killed or failed during the collapse; resumable);
+    - ``"incomplete"``: anything else that is not empty (e.g. killed during deposition, before the first
+      checkpoint; not resumable).
+    """
+    p = Path(out)
+    if not p.exists() or (p.is_dir() and not any(p.iterdir())):
+        return "missing"
+    if (p / "summary.json").is_file():
+        return "finished"
+    if (p / "checkpoint.h5").is_file():
+        return "partial"
+    return "incomplete"
+
+
+def _check_out_dir(p: Path, *, resume: bool, overwrite: bool) -> str:
+    """Raise :class:`RunDirError` if ``p`` cannot be used as asked; return its :func:`run_state`."""
+    if resume and overwrite:
+        raise RunDirError(
+            "--resume and --overwrite exclude each other: resume continues the run in the directory, "
+            "overwrite deletes it"
+        )
+    state = run_state(p)
+    if resume:
+        if state == "missing":
+            what = "is empty" if p.exists() else "does not exist"
+            raise RunDirError(f"--resume: nothing to resume: {p} {what}; run without --resume to start the run")
+        if state == "incomplete":
+            raise RunDirError(
+                f"--resume: {p} has no checkpoint.h5 to resume from (the run stopped before its first checkpoint, "
+                "e.g. during deposition); rerun with --overwrite"
+            )
+    elif state != "missing" and not overwrite:
+        raise RunDirError(f"output directory {p} exists and is not empty; use --resume or --overwrite")
+    return state
+
+
 def prepare_out_dir(out: str | Path, *, resume: bool, overwrite: bool) -> Path:
     """Check (and create) the run directory. An existing non-empty directory is an error unless ``resume``
-    (continue from its checkpoint) or ``overwrite`` (delete it first)."""
+    (continue from its checkpoint) or ``overwrite`` (delete it first); ``resume`` needs a directory with a
+    checkpoint (:func:`run_state` ``"partial"`` or ``"finished"``); ``resume`` with ``overwrite`` is an error.
+
+    Raises:
+        RunDirError: as above.
+    """
     p = Path(out)
-    if p.exists() and any(p.iterdir()):
-        if resume:
-            if not (p / "checkpoint.h5").exists():
-                raise RunDirError(f"--resume: {p} has no checkpoint.h5 to resume from")
-            return p
-        if not overwrite:
-            raise RunDirError(f"output directory {p} exists and is not empty; use --resume or --overwrite")
-        shutil.rmtree(p)
+    state = _check_out_dir(p, resume=resume, overwrite=overwrite)
+    if resume:
+        return p
+    if state != "missing":
+        if p.is_dir():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
     p.mkdir(parents=True, exist_ok=True)
     return p
+
+
+# ---------------------------------------------------------------------------------------- the run's own config
+def _fmt_value(v: Any) -> str:
+    if v is None:
+        return "(not set)"
+    return json.dumps(v) if isinstance(v, str) else repr(v)
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    """Nested dicts (and lists of dicts, e.g. ``particles``) as ``{dotted key: value}``; tuples as lists."""
+    if isinstance(d, Mapping):
+        items = [(str(k), v) for k, v in d.items()]
+    elif isinstance(d, (list, tuple)) and d and all(isinstance(v, Mapping) for v in d):
+        items = [(str(i), v) for i, v in enumerate(d)]
+    else:
+        return {prefix: list(d) if isinstance(d, tuple) else d}
+    out: dict[str, Any] = {}
+    for k, v in items:
+        out.update(_flatten(v, f"{prefix}.{k}" if prefix else k))
+    return out
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    if isinstance(a, bool) or isinstance(b, bool):  # True == 1 in Python, not in a config
+        return type(a) is type(b) and a == b
+    return a == b
+
+
+def config_differences(a: Config | Mapping[str, Any], b: Config | Mapping[str, Any]) -> list[tuple[str, Any, Any]]:
+    """The keys in which two resolved configs differ.
+
+    Args:
+        a, b: a :class:`Config` (compared as ``Config.to_dict()``, defaults filled in) or a resolved config dict
+            as ``Config.to_dict()`` or :func:`stored_config` gives (a raw, partial dict is not resolved here:
+            pass ``load_config(d)`` for that).
+
+    Returns:
+        ``[(dotted key, value in a, value in b), ...]`` in the order of ``a``'s keys (then ``b``'s extra ones);
+        None stands for a key that is not set on that side. Explicit particles appear as ``particles.<i>.<key>``;
+        numbers compare by value (1 == 1.0), NaN equals NaN. Empty when the configs are the same.
+    """
+    fa = _flatten(a.to_dict() if isinstance(a, Config) else a)
+    fb = _flatten(b.to_dict() if isinstance(b, Config) else b)
+    keys = dict.fromkeys([*fa, *fb])
+    return [(k, fa.get(k), fb.get(k)) for k in keys if not _same(fa.get(k), fb.get(k))]
+
+
+def _stored_config_source(out: Path) -> tuple[dict | None, Path | None]:
+    """The run's own resolved config and the file it came from (see :func:`stored_config`)."""
+    from sqwarp.io.h5 import open_result, read_checkpoint_meta
+
+    ck, sj, rh = out / "checkpoint.h5", out / "summary.json", out / "result.h5"
+    if ck.is_file():
+        try:
+            meta = read_checkpoint_meta(ck)
+        except (OSError, ValueError) as exc:  # written atomically, so not by sqwarp (or damaged since)
+            raise RunDirError(f"{ck} cannot be read as a checkpoint: {exc}") from None
+        if meta.get("config"):
+            return tomllib.loads(meta["config"]), ck
+    if sj.is_file():
+        s = json.loads(sj.read_text())
+        if isinstance(s.get("config"), dict):
+            return s["config"], sj
+    if rh.is_file():
+        try:
+            with open_result(rh) as f:
+                text = f.attrs.get("config")
+        except OSError:  # unreadable (e.g. killed while it was created): no config to tell
+            return None, None
+        if text:
+            return tomllib.loads(text.decode() if isinstance(text, bytes) else str(text)), rh
+    return None, None
+
+
+def stored_config(out: str | Path) -> dict | None:
+    """The resolved config of the run in directory ``out`` (a dict as ``Config.to_dict()`` gives), or None when it
+    has none. Read from the checkpoint meta (``"config"``, resolved TOML), else from ``summary.json["config"]``
+    (a finished run), else from the ``config`` attribute of ``result.h5`` (checkpoints of older versions).
+
+    Raises:
+        RunDirError: ``out/checkpoint.h5`` exists but cannot be read as a checkpoint.
+    """
+    return _stored_config_source(Path(out))[0]
+
+
+def _check_resume(cfg: Config, out: Path, *, resume: bool, overwrite: bool) -> RunResult | None:
+    """Before anything is written: refuse a directory that cannot be used as asked (:class:`RunDirError`) and, on
+    resume, a config that differs from the run's own (:class:`ConfigMismatchError`). Returns the existing result
+    of a finished run that is resumed (left untouched), else None."""
+    state = _check_out_dir(out, resume=resume, overwrite=overwrite)
+    if not resume:
+        return None
+    own, source = _stored_config_source(out)
+    if own is not None:
+        diffs = config_differences(own, cfg)
+        if diffs:
+            raise ConfigMismatchError(source, diffs)
+    if state != "finished":
+        return None
+    summary = json.loads((out / "summary.json").read_text())
+    return RunResult(out=out, summary=summary, metrics=summary.get("metrics", {}), already_finished=True)
 
 
 def _schedule(cfg: Config) -> dict[str, int]:
@@ -202,6 +386,152 @@ def _final_metrics(cfg: Config, model, state, pairs: np.ndarray, E_p0: float, pr
     return out
 
 
+def energy_metrics(series: Mapping[str, Sequence[float]], E_p0: float, stop_time: float) -> dict[str, float]:
+    """Energy characteristics of a run from its /series samples (see ``docs/metrics.md``).
+
+    Args:
+        series: ``{name: samples}`` with at least ``time`` [s] and the energies [J] ``potential_energy``,
+            ``kinetic_energy_translational``, ``kinetic_energy_rotational``, ``dissipated_energy``,
+            ``elastic_energy``, ``wall_work``; the first sample is t = 0.
+        E_p0: the initial potential energy of the column [J] (the normalisation; NaN ratios if not positive).
+        stop_time: the simulated time at which the run stopped [s].
+
+    Returns:
+        ``energy_balance_error`` (max |E(t) - E(0)| / E_p0, E = E_p + E_k,t + E_k,r + E_d + E_el - W_wall),
+        ``final_potential_ratio``, ``peak_kinetic_translational_ratio``, ``peak_kinetic_time`` [s],
+        ``dissipated_ratio`` (dimensionless, by E_p0) and ``collapse_duration`` [s] (= ``stop_time``).
+    """
+    s = {k: np.asarray(v, dtype=np.float64) for k, v in series.items()}
+    total = (
+        s["potential_energy"]
+        + s["kinetic_energy_translational"]
+        + s["kinetic_energy_rotational"]
+        + s["dissipated_energy"]
+        + s["elastic_energy"]
+        - s["wall_work"]
+    )
+    scale = float(E_p0) if E_p0 > 0 else float("nan")
+    i_peak = int(np.argmax(s["kinetic_energy_translational"]))
+    return {
+        "energy_balance_error": float(np.max(np.abs(total - total[0]))) / scale,
+        "final_potential_ratio": float(s["potential_energy"][-1]) / scale,
+        "peak_kinetic_translational_ratio": float(s["kinetic_energy_translational"][i_peak]) / scale,
+        "peak_kinetic_time": float(s["time"][i_peak]),
+        "dissipated_ratio": float(s["dissipated_energy"][-1]) / scale,
+        "collapse_duration": float(stop_time),
+    }
+
+
+class _SeriesLog:
+    """The /series samples of the run in memory, as they are appended to result.h5 (on resume, the samples up to
+    the checkpoint are read back from the file first), for :func:`energy_metrics`."""
+
+    def __init__(self, writer, resumed: bool) -> None:
+        self.writer = writer
+        g = writer.file["series"]
+        self.values: dict[str, list] = {k: g[k][...].tolist() if resumed else [] for k in SERIES_NAMES}
+
+    def append(self, sample: Mapping[str, Any]) -> None:
+        self.writer.append_series(sample)
+        for k in SERIES_NAMES:
+            self.values[k].append(sample[k])
+
+
+def _restore_checkpoint(cfg: Config, device: str, ck_path: Path):
+    """The collapse system as of the checkpoint: ``(model, state, solver, step, meta, pairs)``, ``pairs`` the
+    touching particle pairs of the checkpoint's sample (None for checkpoints of older versions)."""
+    from sqwarp.io.h5 import read_checkpoint
+
+    arrays, meta = read_checkpoint(ck_path)
+    model, state, solver = _build_collapse(
+        cfg, device, arrays["x"], arrays["q"], arrays["v"], arrays["w"], capacity=int(meta["capacity"])
+    )
+    if "wall_slots" in meta and int(meta["wall_slots"]) != solver.walls.slots:
+        solver.walls.set_slots(int(meta["wall_slots"]))  # as many wall-contact slots as the run had grown to
+    persistent = solver._persistent_arrays(state)
+    names = meta["persistent_names"]
+    saved = [arrays.get(name) for name in names]
+    if len(names) != len(persistent) or any(
+        s is None or s.shape != a.numpy().shape or s.dtype != a.numpy().dtype for a, s in zip(persistent, saved)
+    ):
+        raise RunDirError(
+            f"--resume: {ck_path} was written by another version of sqwarp (its solver arrays do not match this "
+            "one's); rerun without --resume, or with --overwrite"
+        )
+    for a, s in zip(persistent, saved):
+        a.assign(s)
+    solver._built = True
+    solver.diagnostics.narrow_failures = int(meta["narrow_failures"])
+    solver.diagnostics.narrow_fallbacks = int(meta["narrow_fallbacks"])
+    state.time = float(meta["time"])
+    pairs = arrays.get("sample_pairs")
+    return model, state, solver, int(meta["step"]), meta, pairs
+
+
+def _initial_particles(cfg: Config, device: str, outp: Path, bar, dt: float):
+    """The particles the collapse (or run) starts from, ``(x, q, v, w, prep_report)``: the explicit particles,
+    a saved prepared column (``column.prepared``) or a fresh deposition (written to ``prepared.h5``)."""
+    from sqwarp.io.h5 import read_prepared, write_prepared
+    from sqwarp.scene.column import Prepared, deposit
+
+    if cfg.particles:
+        ps = cfg.particles
+        x = np.array([p.position for p in ps])
+        q = np.array([p.quaternion for p in ps])
+        v = np.array([p.velocity for p in ps])
+        w = np.array([p.angular_velocity for p in ps])
+        return x, q, v, w, {"particle_count": len(ps)}
+
+    def dep_progress(stage, t, t_max, ratio):
+        bar.update("deposition", t, t_max, int(t / dt), f"{stage}: KE/PE = {ratio:.1e}")
+
+    src = cfg.sections["column"]["prepared"] if cfg.sections["run"]["kind"] == "column" else ""
+    sh = column_shape(cfg)
+    if src:
+        # rerun the collapse from a saved prepared column (its shapes must be this config's)
+        pc = read_prepared(src)
+        if not np.allclose(pc.semi_axes, [sh.a, sh.b, sh.c]) or not np.allclose(pc.exponents, [sh.m, sh.n]):
+            raise ConfigError("column.prepared", f"{src} holds particles of another shape than [shape]")
+        report = json.loads(pc.meta.get("report", "{}")) | {"prepared_from": str(src)}
+        prep = Prepared(x=pc.x, q=pc.q, v=pc.v, w=pc.w, report=report)
+    else:
+        prep = deposit(cfg, device, progress=dep_progress)
+    bar.done()
+    n = len(prep.x)
+    write_prepared(
+        outp / "prepared.h5",
+        prep.x,
+        prep.q,
+        prep.v,
+        prep.w,
+        np.tile([sh.a, sh.b, sh.c], (n, 1)),
+        np.tile([sh.m, sh.n], (n, 1)),
+        {"report": json.dumps(prep.report), "config": cfg.to_toml()},
+    )
+    return prep.x, prep.q, prep.v, prep.w, prep.report
+
+
+def _remove_gate(cfg: Config, solver) -> None:
+    """Start the collapse: lift the tube, delete the gate or lift it (explicit particles: nothing to remove)."""
+    from sqwarp.scene.column import GATE
+
+    if cfg.particles:
+        return
+    if cfg.sections["run"]["kind"] == "tube":
+        solver.set_wall_velocity(GATE, (0.0, 0.0, cfg.sections["tube"]["lift_speed"]))
+    elif cfg.sections["column"]["gate"] == "delete":
+        solver.set_wall_active(GATE, False)
+    else:
+        solver.set_wall_velocity(GATE, (0.0, 0.0, cfg.sections["column"]["gate_speed"]))
+
+
+def _write_summary(outp: Path, summary: dict) -> None:
+    """summary.json, atomically (the very last step of a run: its presence marks the run finished)."""
+    tmp = outp / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, default=float))
+    os.replace(tmp, outp / "summary.json")
+
+
 def run(
     config: str | Path | dict | Config,
     out: str | Path | None = None,
@@ -219,29 +549,33 @@ def run(
         config: a TOML path, TOML text, a dict or a validated :class:`Config`.
         out: run directory; default ``runs/<run.name>``.
         device: Warp device; default ``cuda:0`` when present, else ``cpu``.
-        resume: continue from ``out/checkpoint.h5``.
-        overwrite: delete an existing ``out`` first.
+        resume: continue the run in ``out`` from its ``checkpoint.h5`` (a partial run); a finished run (with
+            ``summary.json``) is left untouched and its existing result returned (``already_finished``). The
+            config must be the run's own (compared resolved, :func:`config_differences`).
+        overwrite: delete an existing ``out`` first (not together with ``resume``).
         progress: show a progress line on stderr.
         abort_after_checkpoints: testing aid: raise :class:`RunAborted` right after this many checkpoints of the
             collapse have been written (as if the process had been killed there).
 
     Raises:
         ConfigError: invalid configuration (nothing is written).
-        RunDirError: ``out`` exists and is not empty.
+        RunDirError: ``out`` exists and is not empty (without resume or overwrite); resume of a missing, empty
+            or checkpoint-less directory; resume together with overwrite (nothing is written).
+        ConfigMismatchError: resume with a config that differs from the run's own (nothing is written).
         SimulationError: the state became non-finite (the last checkpoint is kept).
     """
     cfg = config if isinstance(config, Config) else load_config(config)  # bad input stops here
     outp_req = Path(out) if out is not None else Path("runs") / cfg.sections["run"]["name"]
-    if outp_req.exists() and any(outp_req.iterdir()) and not (resume or overwrite):
-        raise RunDirError(f"output directory {outp_req} exists and is not empty; use --resume or --overwrite")
+    finished = _check_resume(cfg, outp_req, resume=resume, overwrite=overwrite)
+    if finished is not None:
+        return finished
 
     import warp as wp
 
     import sqwarp
-    from sqwarp.io.h5 import ResultWriter, read_checkpoint, write_checkpoint, write_prepared
+    from sqwarp.io.h5 import ResultWriter, write_checkpoint
     from sqwarp.io.vtk import VtkSeries
     from sqwarp.progress import Progress
-    from sqwarp.scene.column import GATE, Prepared, deposit
 
     device = device or default_device()
     wp.config.quiet = True
@@ -258,89 +592,24 @@ def run(
     ck_path = outp / "checkpoint.h5"
     resuming = resume and ck_path.exists()
 
-    # ---- preparation (deposition) or explicit particles
+    # ---- preparation (deposition) or explicit particles, or the state of the checkpoint
     if resuming:
-        arrays, meta = read_checkpoint(ck_path)
+        model, state, solver, step, meta, pairs = _restore_checkpoint(cfg, device, ck_path)
         prep_report = meta["prep_report"]
-        x = arrays["x"]
-        model, state, solver = _build_collapse(
-            cfg, device, x, arrays["q"], arrays["v"], arrays["w"], capacity=int(meta["capacity"])
-        )
-        if "wall_slots" in meta and int(meta["wall_slots"]) != solver.walls.slots:
-            solver.walls.set_slots(int(meta["wall_slots"]))  # as many wall-contact slots as the run had grown to
-        persistent = solver._persistent_arrays(state)
-        names = meta["persistent_names"]
-        saved = [arrays.get(name) for name in names]
-        if len(names) != len(persistent) or any(
-            s is None or s.shape != a.numpy().shape or s.dtype != a.numpy().dtype for a, s in zip(persistent, saved)
-        ):
-            raise RunDirError(
-                f"--resume: {ck_path} was written by another version of sqwarp (its solver arrays do not match this "
-                "one's); rerun without --resume, or with --overwrite"
-            )
-        for a, s in zip(persistent, saved):
-            a.assign(s)
-        solver._built = True
-        solver.diagnostics.narrow_failures = int(meta["narrow_failures"])
-        solver.diagnostics.narrow_fallbacks = int(meta["narrow_fallbacks"])
-        state.time = float(meta["time"])
-        step = int(meta["step"])
         E_p0 = float(meta["E_p0"])
+        wall_before = float(meta.get("wall_time_s", 0.0))  # wall time of the earlier sessions, to the checkpoint
+        stopped = meta.get("stop_reason")  # set in the final checkpoint: nothing left to simulate
     else:
-        if cfg.particles:
-            ps = cfg.particles
-            x = np.array([p.position for p in ps])
-            q = np.array([p.quaternion for p in ps])
-            v = np.array([p.velocity for p in ps])
-            w = np.array([p.angular_velocity for p in ps])
-            prep_report = {"particle_count": len(ps)}
-        else:
-            prep_path = outp / "prepared.h5"
-
-            def dep_progress(stage, t, t_max, ratio):
-                bar.update("deposition", t, t_max, int(t / dt), f"{stage}: KE/PE = {ratio:.1e}")
-
-            src = cfg.sections["column"]["prepared"] if cfg.sections["run"]["kind"] == "column" else ""
-            if src:
-                # rerun the collapse from a saved prepared column (its shapes must be this config's)
-                from sqwarp.io.h5 import read_prepared
-
-                pc = read_prepared(src)
-                sh = column_shape(cfg)
-                if not np.allclose(pc.semi_axes, [sh.a, sh.b, sh.c]) or not np.allclose(pc.exponents, [sh.m, sh.n]):
-                    raise ConfigError("column.prepared", f"{src} holds particles of another shape than [shape]")
-                report = json.loads(pc.meta.get("report", "{}")) | {"prepared_from": str(src)}
-                prep = Prepared(x=pc.x, q=pc.q, v=pc.v, w=pc.w, report=report)
-            else:
-                prep = deposit(cfg, device, progress=dep_progress)
-            bar.done()
-            x, q, v, w = prep.x, prep.q, prep.v, prep.w
-            prep_report = prep.report
-            sh = column_shape(cfg)
-            write_prepared(
-                prep_path,
-                x,
-                q,
-                v,
-                w,
-                np.tile([sh.a, sh.b, sh.c], (len(x), 1)),
-                np.tile([sh.m, sh.n], (len(x), 1)),
-                {"report": json.dumps(prep_report), "config": cfg.to_toml()},
-            )
+        x, q, v, w, prep_report = _initial_particles(cfg, device, outp, bar, dt)
         model, state, solver = _build_collapse(cfg, device, x, q, v, w)
         step = 0
         state.time = 0.0
-        if not cfg.particles:
-            col = cfg.sections["column"]
-            if cfg.sections["run"]["kind"] == "tube":
-                solver.set_wall_velocity(GATE, (0.0, 0.0, cfg.sections["tube"]["lift_speed"]))
-            elif col["gate"] == "delete":
-                solver.set_wall_active(GATE, False)
-            else:
-                solver.set_wall_velocity(GATE, (0.0, 0.0, col["gate_speed"]))
+        _remove_gate(cfg, solver)
         from sqwarp.kernels.integrate import energies
 
         E_p0 = energies(model, state, solver.deterministic)["potential"]
+        wall_before = 0.0
+        stopped = None
     solver.check_interval = sched["block"]
     semi = model.semi_axes.numpy()
     semi_min = semi.min(axis=1).astype(np.float64)
@@ -368,6 +637,7 @@ def run(
         writer.truncate_after(state.time)
         if vtk is not None:
             vtk.truncate_after(state.time)
+    series = _SeriesLog(writer, resumed=resuming)
 
     from sqwarp import metrics as M
 
@@ -405,10 +675,13 @@ def run(
 
     n_ck = [0]
 
-    def checkpoint():
+    def checkpoint(pairs: np.ndarray, stopped: str | None = None):
+        """``pairs``: the touching pairs of the current sample (the deposit of the final metrics); ``stopped``:
+        the stop reason, in the final checkpoint (a resume from it only writes the metrics and the summary)."""
         names = [f"p{k}" for k in range(len(solver._persistent_arrays(state)))]
         arrays = {nm: a.numpy() for nm, a in zip(names, solver._persistent_arrays(state))}
         arrays.update({"x": state.x.numpy(), "q": state.q.numpy(), "v": state.v.numpy(), "w": state.w.numpy()})
+        arrays["sample_pairs"] = pairs
         meta = {
             "time": state.time,
             "step": step,
@@ -419,6 +692,9 @@ def run(
             "narrow_fallbacks": solver.diagnostics.narrow_fallbacks,
             "E_p0": E_p0,
             "prep_report": prep_report,
+            "config": cfg.to_toml(),  # the run's own resolved config: a resume must give the same
+            "wall_time_s": wall_before + (time.perf_counter() - t_wall0),  # over all sessions, to this checkpoint
+            "stop_reason": stopped,
         }
         write_checkpoint(ck_path, arrays, meta)
         n_ck[0] += 1
@@ -430,15 +706,13 @@ def run(
     if not resuming:
         solver.evaluate_contacts(state)
         s, pairs, _ = _sample(solver, state, model, semi_min, diag0)
-        writer.append_series(s)
+        series.append(s)
         write_frame()
-        checkpoint()
+        checkpoint(pairs)
     rest = cfg.sections["rest"]
-    stopped = "end_time"
-    pairs = np.zeros((0, 2), np.int64)
     t_end = sched["end"] * dt
     step0, t_loop0, t_solver = step, time.perf_counter(), 0.0
-    while step < sched["end"]:
+    while stopped is None and step < sched["end"]:
         n = min(sched["series"], sched["end"] - step)
         t0 = time.perf_counter()
         solver.simulate(state, n)  # returns after its last host check, i.e. synchronised
@@ -448,7 +722,7 @@ def run(
         diag = (solver.diagnostics.narrow_failures, solver.diagnostics.narrow_fallbacks)
         s, pairs, _ = _sample(solver, state, model, semi_min, diag0)
         diag0 = diag
-        writer.append_series(s)
+        series.append(s)
         if step % sched["frame"] == 0 or step in sched["render"]:
             write_frame()
         bar.update(
@@ -458,23 +732,30 @@ def run(
             step,
             f"Z = {s['coordination_number']:.2f}",
         )
-        if step % sched["checkpoint"] == 0:
-            checkpoint()
         if (
             not cfg.particles
             and state.time >= rest["min_time"]
             and s["deposit_kinetic_energy"] < rest["ke_ratio"] * max(E_p0, 1e-300)
         ):
             stopped = "rest"
-            break
+            break  # before the periodic checkpoint: a checkpoint at rest is the final one, marked so
+        if step % sched["checkpoint"] == 0:
+            checkpoint(pairs)
+    stopped = stopped or "end_time"
+    if pairs is None:  # resumed at the end from an older checkpoint without its sample's pairs: evaluate them
+        solver.evaluate_contacts(state)
+        _, pairs, _ = _sample(solver, state, model, semi_min, diag0)
     bar.done()
     t_loop = time.perf_counter() - t_loop0
-    if step % sched["frame"] != 0:
+    frame_times = writer.file["frames/time"]
+    if not frame_times.shape[0] or frame_times[-1] < state.time:  # the final state's frame, once
         write_frame()
-    checkpoint()
+    checkpoint(pairs, stopped)
     metrics = _final_metrics(cfg, model, state, pairs, E_p0, prep_report)
+    metrics.update(energy_metrics(series.values, E_p0, state.time))
     writer.write_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
     writer.close()
+    wall_session = time.perf_counter() - t_wall0
     summary = {
         "metrics": metrics,
         "stop_reason": stopped,
@@ -482,7 +763,9 @@ def run(
             "sqwarp_version": sqwarp.__version__,
             "warp_version": wp.__version__,
             "device": wp.get_device(device).name,
-            "wall_time_s": time.perf_counter() - t_wall0,
+            # over all sessions of a resumed run (each to the checkpoint the next resumed from), and this one's
+            "wall_time_s": wall_before + wall_session,
+            "session_wall_time_s": wall_session,
             "collapse_wall_time_s": t_loop,
             # steps/s of the collapse (or run) phase: with output and checks, and of the solver alone
             "collapse_steps_per_s": (step - step0) / t_loop if t_loop > 0 else None,
@@ -498,7 +781,5 @@ def run(
         "preparation": prep_report,
         "config": cfg.to_dict(),
     }
-    tmp = outp / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, default=float))
-    os.replace(tmp, outp / "summary.json")
+    _write_summary(outp, summary)
     return RunResult(out=outp, summary=summary, metrics=metrics)

@@ -472,6 +472,24 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dic
     return arrays, json.loads(attrs.get("meta", "{}"))
 
 
+def read_checkpoint_meta(path: str | os.PathLike) -> dict[str, Any]:
+    """The meta dict of a file written by :func:`write_checkpoint`, without reading its arrays (e.g. to check a
+    run's stored config before resuming it).
+
+    Raises:
+        ValueError: the file is not a checkpoint.
+    """
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        fmt = f.attrs.get("format")
+        fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
+        if fmt != _CHECKPOINT_FORMAT:
+            raise ValueError(f"{path} is not a checkpoint (format {fmt!r})")
+        text = f.attrs.get("meta", "{}")
+    return json.loads(text.decode() if isinstance(text, bytes) else text)
+
+
 class PreparedColumn(NamedTuple):
     """A prepared (deposited) column as read by :func:`read_prepared`; arrays as written (usually float32)."""
 
