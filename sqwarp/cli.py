@@ -1,8 +1,10 @@
 # SPDX-License-Identifier: Apache-2.0
 """Command line: ``sqwarp demo | run | render``.
 
-Exit status: 0 on success, 2 on bad input (invalid config, non-empty output directory, unknown device), 1 when
-the simulation failed (non-finite state; the last checkpoint is kept).
+Exit status: 0 on success, 2 on bad input (invalid config, non-empty output directory, unknown device; with
+``--resume``: nothing to resume, a config other than the run's own, ``--overwrite`` too), 1 when the simulation
+failed (non-finite state; the last checkpoint is kept). ``--resume`` of a finished run prints its result and
+exits 0 without changing anything (``demo --resume`` renders its PNGs only if it has none).
 """
 
 from __future__ import annotations
@@ -43,6 +45,16 @@ def _parser() -> argparse.ArgumentParser:
     g = sub.add_parser("render", help="velocity-contour snapshots and time-series plots (PNG) of a run")
     g.add_argument("run_dir", help="run directory (with result.h5)")
     g.add_argument("--times", type=float, nargs="*", default=None, help="snapshot times [s] (default: config)")
+
+    st = sub.add_parser("study", help="a set of runs (cases x seeds) from a study TOML, resumable, with a table")
+    from sqwarp.study import add_study_arguments
+
+    add_study_arguments(st)
+
+    rp = sub.add_parser("report", help="the reference study's figures and findings table from a study directory")
+    from sqwarp.report import add_report_arguments
+
+    add_report_arguments(rp)
     return p
 
 
@@ -56,9 +68,18 @@ def main(argv: list[str] | None = None) -> int:
     # Warp's start-up banner and module-load lines are noise on the command line (SQWARP_WARP_VERBOSE=1 keeps them)
     wp.config.quiet = not os.environ.get("SQWARP_WARP_VERBOSE")
     from sqwarp.config import ConfigError
+    from sqwarp.render import RenderError
     from sqwarp.runner import RunDirError
 
     try:
+        if args.command == "study":
+            from sqwarp.study import study_main
+
+            return study_main(args)
+        if args.command == "report":
+            from sqwarp.report import report_main
+
+            return report_main(args)
         if args.command == "render":
             from sqwarp.render import render_run
 
@@ -69,6 +90,11 @@ def main(argv: list[str] | None = None) -> int:
         from sqwarp.runner import run
         from sqwarp.solver import SimulationError
 
+        if args.resume and args.overwrite:
+            raise RunDirError(
+                "--resume and --overwrite exclude each other: resume continues the run in the "
+                "directory, overwrite deletes it"
+            )
         if args.command == "demo":
             cfg_src = demo_config_text()
             out = args.out
@@ -97,13 +123,16 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"run directory: {res.out}  ({res.summary['run']['wall_time_s']:.1f} s on {res.summary['run']['device']})"
         )
-        if args.command == "demo":
+        if res.already_finished:
+            print(f"sqwarp: {res.out} is finished already (summary.json); nothing was run or written", file=sys.stderr)
+        rendered = res.out / "render"
+        if args.command == "demo" and not (res.already_finished and rendered.is_dir() and any(rendered.iterdir())):
             from sqwarp.render import render_run
 
             for pth in render_run(res.out):
                 print(pth)
         return 0
-    except (ConfigError, RunDirError, FileNotFoundError) as exc:
+    except (ConfigError, RunDirError, RenderError, FileNotFoundError) as exc:
         print(f"sqwarp: error: {exc}", file=sys.stderr)
         return 2
 

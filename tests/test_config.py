@@ -149,11 +149,17 @@ def test_cli_missing_file_and_non_empty_out(tmp_path, capsys):
 
 
 def test_all_shipped_configs_validate():
-    """Every TOML under configs/ validates (the study cases, verification scenes and the demo)."""
+    """Every TOML under configs/ validates (the study cases, verification scenes and the demo); a study file
+    (a [study] table) validates as a study, which validates each of its case configs."""
+    from sqwarp.study import load_study
+
     files = sorted(CONFIG_DIR.rglob("*.toml"))
     assert files
     for f in files:
-        load_config(f)
+        if "study" in tomllib.loads(f.read_text()):
+            assert load_study(f, "/nonexistent").tasks()
+        else:
+            load_config(f)
 
 
 def test_resolved_config_round_trip():

@@ -1,0 +1,278 @@
+# SPDX-License-Identifier: Apache-2.0
+"""``sqwarp study``: expansion and up-front validation of study files, the local executor (skip, resume, retry,
+kill and restart) and the Dask executor with a worker killed mid-case, on tiny CPU columns.
+
+References: the study file itself (the expanded cases are the product it names, exactly), the run directories
+(each table row is its run's summary.json, verbatim), numpy's mean and sample standard deviation (the aggregated
+table), and an uninterrupted study (a killed and restarted one must end with the same set of finished runs,
+each exactly once, the finished ones untouched).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_run import TINY
+
+from sqwarp.cli import main
+from sqwarp.config import dumps_toml
+from sqwarp.study import LocalExecutor, StudyError, load_study, run_study
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _write_study(tmp: Path, body: str, base: dict | None = None) -> Path:
+    """A base config (TINY on the CPU, shortened) and a study file naming it."""
+    b = copy.deepcopy(base or TINY)
+    b["time"]["end_time"] = 0.15
+    b["rest"]["min_time"] = 0.15
+    b["output"].update({"render_times": [], "checkpoint_interval": 0.05, "vtk": False})
+    (tmp / "base.toml").write_text(dumps_toml(b))
+    p = tmp / "study.toml"
+    p.write_text('[study]\nname = "tiny"\nbase = "base.toml"\n' + body)
+    return p
+
+
+def test_jin2025_expands_to_the_papers_24_cases():
+    """The shipped study file against the paper's case list (paper-case.md: A in {1/3, 1/2, 1, 2, 3} at B = 2,
+    B in {2, 3, 4, 5} at A = 1, theta in {0, 45, 90, 135} at A3-B2, each short and tall): exactly those 24 cases,
+    A1-B2 once although two series name it, 3 seeds each, every config valid; the tall and short columns differ in
+    column.height as the paper's (0.06 and 0.18 m)."""
+    s = load_study(ROOT / "configs/study/jin2025.toml", "/nonexistent/study")
+    names = [c.name for c in s.cases]
+    want = {f"{h}_A{a}_B2" for h in ("short", "tall") for a in ("0.333", "0.5", "1", "2", "3")}
+    want |= {f"{h}_A1_B{b}" for h in ("short", "tall") for b in (3, 4, 5)}
+    want |= {f"{h}_A3_B2_theta{t}" for h in ("short", "tall") for t in (0, 45, 90, 135)}
+    assert len(names) == len(set(names)) == 24 and set(names) == want
+    assert s.seeds == [1, 2, 3] and len(s.tasks()) == 72
+    by = {c.name: c.overrides for c in s.cases}
+    assert by["tall_A0.333_B2"]["column.height"] == 0.18 and by["short_A0.333_B2"]["column.height"] == 0.06
+    assert by["tall_A0.333_B2"]["shape.aspect_ratio"] == pytest.approx(1.0 / 3.0, rel=1e-15)
+    assert by["short_A3_B2_theta135"]["column.orientation"] == 135.0
+    assert by["short_A1_B5"]["column.orientation"] == "random"
+    assert not Path("/nonexistent/study").exists()  # loading validates, it writes nothing
+    m = load_study(ROOT / "configs/study/man2021.toml", "/nonexistent/study")
+    assert [c.name for c in m.cases] == ["man2021_cubes_tube"] and len(m.tasks()) == 3
+
+
+@pytest.mark.parametrize(
+    "body, needle",
+    [
+        ('seeds = [1, 1]\n[[group]]\nname = "x"\n', "study.seeds"),
+        ('seeds = [1]\ncolour = 3\n[[group]]\nname = "x"\n', "study.colour"),
+        ('seeds = [1]\n[[group]]\nname = "bad"\n[group.set]\n"shape.blockiness" = 1.0\n', "case bad (seed 1)"),
+        (
+            'seeds = [1]\n[[group]]\nname = "x{frction}"\n[group.vary]\n"material.frction" = [0.1, 0.2]\n',
+            "material.frction",
+        ),
+        ('seeds = [1]\n[[group]]\nname = "x{A}"\n[group.vary]\n"material.friction" = [0.1]\n', "template"),
+        (
+            'seeds = [1]\n[[group]]\nname = "x"\n[group.set]\n"material.friction" = 0.1\n'
+            '[[group]]\nname = "x"\n[group.set]\n"material.friction" = 0.2\n',
+            "named twice",
+        ),
+    ],
+)
+def test_bad_study_is_rejected_before_anything_is_written(tmp_path, capsys, body, needle):
+    """Every malformed study (duplicate seeds, unknown key, an invalid value in one case, a misspelt config key,
+    a template field no entry fills, one name for two cases) exits 2 with a message naming the case or key, and
+    the study directory is not created (interfaces.md: bad input loses nothing and writes nothing)."""
+    p = _write_study(tmp_path, body)
+    with pytest.raises(StudyError, match=needle.replace("(", r"\(").replace(")", r"\)")):
+        load_study(p, tmp_path / "out")
+    assert main(["study", str(p), "--out", str(tmp_path / "out"), "--device", "cpu", "--quiet"]) == 2
+    assert needle.split(" (")[0] in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+STUDY2 = """seeds = [1, 2]
+[[group]]
+name = "mu{friction}"
+[group.vary]
+"material.friction" = [0.3, 0.6]
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory):
+    """Two cases (friction 0.3, 0.6) x two seeds, two CPU workers."""
+    tmp = tmp_path_factory.mktemp("study")
+    p = _write_study(tmp, STUDY2)
+    res = run_study(p, tmp / "out", executor=LocalExecutor("cpu", workers=2), progress=False)
+    return p, res
+
+
+def test_study_table_is_the_run_directories(tiny_study):
+    """Every (case, seed) is a normal run directory and has one row; each row's metrics are its summary.json's,
+    verbatim; the aggregated row is numpy's mean and sample standard deviation (ddof = 1) of the seeds, to
+    float64 round-off (math.fsum against numpy's pairwise sum: 1e-15 relative)."""
+    p, res = tiny_study
+    out = res.out
+    assert res.failed == 0 and len(res.rows) == 4
+    assert sorted((r["case"], r["seed"]) for r in res.rows) == [("mu0.3", 1), ("mu0.3", 2), ("mu0.6", 1), ("mu0.6", 2)]
+    doc = json.loads((out / "study.json").read_text())
+    assert doc["varying"] == ["material.friction"] and len(doc["rows"]) == 4
+    for r in res.rows:
+        s = json.loads((out / r["run_dir"] / "summary.json").read_text())
+        assert r["status"] == "done" and r["device"] == s["run"]["device"] == "CPU"
+        assert r["runout_distance"] == s["metrics"]["runout_distance"]
+        assert r["material.friction"] == s["config"]["material"]["friction"]
+        assert s["config"]["run"]["seed"] == r["seed"] and s["config"]["run"]["name"] == r["case"]
+    for a in res.aggregate:
+        vals = np.array([r["runout_distance"] for r in res.rows if r["case"] == a["case"]])
+        assert a["n"] == 2
+        assert a["runout_distance_mean"] == pytest.approx(vals.mean(), rel=1e-15)
+        assert a["runout_distance_std"] == pytest.approx(vals.std(ddof=1), rel=1e-12, abs=1e-18)
+    header = (out / "study.csv").read_text().splitlines()[0].split(",")
+    assert {"case", "seed", "material.friction", "runout_distance", "stop_reason", "device", "wall_time_s"} <= set(
+        header
+    )
+    assert len((out / "study.csv").read_text().splitlines()) == 5
+    assert len((out / "study_mean.csv").read_text().splitlines()) == 3
+
+
+def test_study_rerun_skips_finished_runs(tiny_study, capsys):
+    """Running a finished study again runs nothing: every file of every run directory keeps its bytes and
+    modification time (the reference is the directory before the rerun), and the table is the same."""
+    p, res = tiny_study
+    before = {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in (res.out / "runs").rglob("*") if f.is_file()}
+    assert main(["study", str(p), "--out", str(res.out), "--device", "cpu", "--workers", "2"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("(already done)") == 4
+    after = {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in (res.out / "runs").rglob("*") if f.is_file()}
+    assert after == before
+    assert json.loads((res.out / "study.json").read_text())["rows"] == json.loads(json.dumps(res.rows, default=float))
+
+
+def test_study_refuses_a_directory_of_another_config(tiny_study, tmp_path, capsys):
+    """A study directory whose runs were made with another config (here case mu0.6 asked again with friction 0.5) is
+    refused before anything runs (exit 2), naming the case, the seed and the key; the runs are untouched."""
+    _, res = tiny_study
+    s_other = _write_study(
+        tmp_path, STUDY2.replace('name = "mu{friction}"', 'name = "mu0.6"').replace("0.3, 0.6", "0.5")
+    )
+    assert main(["study", str(s_other), "--out", str(res.out), "--device", "cpu", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "mu0.6 (seed 1)" in err and "material.friction: 0.6 (run) != 0.5 (study)" in err
+    assert res.out.joinpath("runs/mu0.6/seed1/summary.json").exists()
+
+
+def test_failed_case_is_retried_once_then_reported(tmp_path, tiny_study):
+    """A case that passes validation but fails at run time (its column.prepared file holds particles of another
+    shape, which only the run can see) is tried twice, reported as failed with the error, and does not stop the
+    study: the other case finishes and the study exits 1."""
+    _, res = tiny_study
+    prepared = res.out / "runs/mu0.3/seed1/prepared.h5"
+    body = (
+        f'seeds = [1]\n[[group]]\nname = "ok"\n[[group]]\nname = "bad"\n[group.set]\n"shape.blockiness" = 3.0\n'
+        f'"column.prepared" = "{prepared}"\n'
+    )
+    p = _write_study(tmp_path, body)
+    assert main(["study", str(p), "--out", str(tmp_path / "out"), "--device", "cpu", "--workers", "2", "--quiet"]) == 1
+    rows = {r["case"]: r for r in json.loads((tmp_path / "out/study.json").read_text())["rows"]}
+    assert rows["ok"]["status"] == "done"
+    assert rows["bad"]["status"] == "failed" and rows["bad"]["attempts"] == 2
+    assert "another shape" in rows["bad"]["error"]
+    log = (tmp_path / "out/logs/bad_seed1.log").read_text()
+    assert log.count(" start bad seed 1\n") == 2
+
+
+def _runs_state(out: Path) -> tuple[list[Path], list[Path]]:
+    runs = [d for d in (out / "runs").glob("*/seed*") if d.is_dir()] if (out / "runs").exists() else []
+    done = [d for d in runs if (d / "summary.json").exists()]
+    partial = [d for d in runs if (d / "checkpoint.h5").exists() and not (d / "summary.json").exists()]
+    return done, partial
+
+
+def test_killed_study_restarts_without_losing_work(tmp_path):
+    """The local executor killed (SIGKILL, as a lost terminal or a scheduler would) while one run is finished and
+    another is part-way: its worker processes die with it (no run directory changes after the kill), and the
+    same command again skips the finished run (bytes and mtime unchanged), resumes the partial one from its
+    checkpoint (its summary says resumed) and ends with every run exactly once in the table."""
+    body = 'seeds = [1, 2, 3]\n[[group]]\nname = "mu{friction}"\n[group.vary]\n"material.friction" = [0.5]\n'
+    p = _write_study(tmp_path, body)
+    base = (tmp_path / "base.toml").read_text().replace("end_time = 0.15", "end_time = 0.4")
+    (tmp_path / "base.toml").write_text(base.replace("min_time = 0.15", "min_time = 0.4"))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "sqwarp.cli", "study", str(p), "--out", str(out), "--device", "cpu"]
+    proc = subprocess.Popen([*cmd, "--workers", "2", "--quiet"], cwd=ROOT)
+    t_end = time.time() + 240
+    while time.time() < t_end:
+        done, partial = _runs_state(out)
+        if done and partial:
+            break
+        assert proc.poll() is None, "the study ended before it could be killed"
+        time.sleep(0.1)
+    else:
+        pytest.fail("no finished and partial run at the same time")
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    time.sleep(1.5)
+    snap = {f: (f.stat().st_mtime_ns, f.stat().st_size) for f in (out / "runs").rglob("*") if f.is_file()}
+    time.sleep(2.0)
+    assert {f: (f.stat().st_mtime_ns, f.stat().st_size) for f in (out / "runs").rglob("*") if f.is_file()} == snap
+    finished = {d: (d / "summary.json").read_bytes() for d in done}
+    resumed = partial[0]
+    r = subprocess.run([*cmd, "--workers", "2"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    for d, b in finished.items():
+        assert (d / "summary.json").read_bytes() == b
+    assert json.loads((resumed / "summary.json").read_text())["run"]["resumed"] is True
+    rows = json.loads((out / "study.json").read_text())["rows"]
+    assert sorted((x["case"], x["seed"]) for x in rows) == [("mu0.5", 1), ("mu0.5", 2), ("mu0.5", 3)]
+    assert all(x["status"] == "done" for x in rows)
+
+
+def test_dask_local_cluster_with_a_worker_killed(tmp_path):
+    """The Dask executor on a LocalCluster of two single-thread worker processes, one of which is killed
+    (SIGKILL) while its case is part-way: the scheduler reruns the case on a worker, which resumes it from the run
+    directory; the table is complete, with each (case, seed) once, all done, and the killed case resumed."""
+    distributed = pytest.importorskip("distributed")
+    from sqwarp.study import DaskExecutor
+
+    body = 'seeds = [1, 2, 3]\n[[group]]\nname = "mu{friction}"\n[group.vary]\n"material.friction" = [0.5]\n'
+    p = _write_study(tmp_path, body)
+    base = (tmp_path / "base.toml").read_text().replace("end_time = 0.15", "end_time = 0.4")
+    (tmp_path / "base.toml").write_text(base.replace("min_time = 0.15", "min_time = 0.4"))
+    out = tmp_path / "out"
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as lc:
+        with distributed.Client(lc) as client:
+            pids = client.run(os.getpid)
+            killed: list[str] = []
+
+            def killer():
+                t_end = time.time() + 240
+                while time.time() < t_end and not killed:
+                    _, partial = _runs_state(out)
+                    proc = client.processing()
+                    for addr, keys in proc.items():
+                        if (
+                            keys
+                            and partial
+                            and any(f"sqwarp-{d.parent.name}-{d.name}-" in str(k) for k in keys for d in partial)
+                        ):
+                            os.kill(pids[addr], signal.SIGKILL)
+                            killed.append(addr)
+                            return
+                    time.sleep(0.1)
+
+            import threading
+
+            th = threading.Thread(target=killer, daemon=True)
+            th.start()
+            res = run_study(p, out, executor=DaskExecutor(client), progress=False)
+            th.join(5)
+    assert killed, "no worker was killed mid-case"
+    assert sorted((x["case"], x["seed"]) for x in res.rows) == [("mu0.5", 1), ("mu0.5", 2), ("mu0.5", 3)]
+    assert res.failed == 0
+    resumed = [json.loads((out / x["run_dir"] / "summary.json").read_text())["run"]["resumed"] for x in res.rows]
+    assert any(resumed)
