@@ -653,15 +653,17 @@ def write_tables(study: Study) -> tuple[list[dict[str, Any]], list[dict[str, Any
 
 # ---------------------------------------------------------------------------------------------------- the study
 def _order(tasks: Sequence[Task]) -> list[Task]:
-    """Longest first (a tall column before a short one, blocky before round), so the last slot to finish does not
-    start the study's longest run last; otherwise in study order."""
+    """Seed by seed, and within a seed the longest run first (a tall column before a short one, blocky before
+    round): a study stopped part-way then has every case of its first seeds, and the last slot to finish does not
+    start the longest run last."""
+    seeds = sorted({t.seed for t in tasks})
 
-    def cost(t: Task) -> float:
+    def key(t: Task) -> tuple[int, float]:
         c = load_config(t.config).sections
         h = c["tube"]["height"] if c["run"]["kind"] == "tube" else c["column"]["height"]
-        return -h * c["column"]["length"] * (1.0 + 0.2 * (c["shape"]["blockiness"] - 2.0))
+        return seeds.index(t.seed), -h * c["column"]["length"] * (1.0 + 0.2 * (c["shape"]["blockiness"] - 2.0))
 
-    return sorted(tasks, key=cost)
+    return sorted(tasks, key=key)
 
 
 class _Reporter:
