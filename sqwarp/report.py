@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from sqwarp.study import StudyError
+
 HEIGHTS = ("short", "tall")
 #: columns at most this tall [m] are "short" (the study's short columns are 0.06 m, tall ones 0.18 m)
 SHORT_MAX_HEIGHT = 0.12
@@ -61,10 +63,6 @@ FRAME_TOL = 0.026  #: [s] orientation frames are every 50 ms
 MAN2021_RF = (("measured (Man et al. 2021)", 0.225), ("paper's simulation", 0.220))  #: R_f references [m]
 DPI = 110
 _STYLE = {"short": {"color": "C0", "marker": "o", "ls": "-"}, "tall": {"color": "C3", "marker": "s", "ls": "--"}}
-
-
-class StudyError(ValueError):
-    """The directory is not a readable study directory (no or invalid ``study.json``)."""
 
 
 # ---------------------------------------------------------------------------------------------------- data model
@@ -218,7 +216,7 @@ def _case_from_row(name: str, row: dict) -> Case:
     )
 
 
-def load_study(study_dir: str | Path) -> Study:
+def read_study_dir(study_dir: str | Path) -> Study:
     """Read ``study.json`` of a study directory (result files are read later, on demand).
 
     Raises:
@@ -1088,7 +1086,7 @@ def report(study_dir: str | Path, out: str | Path | None = None) -> ReportResult
     Raises:
         StudyError: no or invalid ``study.json``.
     """
-    study = load_study(study_dir)
+    study = read_study_dir(study_dir)
     fig_dir = Path(out) if out is not None else study.path / "report"
     fig_dir.mkdir(parents=True, exist_ok=True)
     complete_metrics(study)
@@ -1140,7 +1138,7 @@ __all__ = [
     "complete_metrics",
     "evaluate_findings",
     "findings_markdown",
-    "load_study",
+    "read_study_dir",
     "mean_curve",
     "orientation_series",
     "read_run",

@@ -216,7 +216,7 @@ def test_findings_hold_when_built_to_hold(full_report: R.ReportResult) -> None:
     assert "weakens" in f1.note
     f3 = full_report.findings[2]
     assert any("collapse_duration" in c.label for c in f3.comparisons)
-    study = R.load_study(full_report.study_dir)
+    study = R.read_study_dir(full_report.study_dir)
     R.complete_metrics(study)
     assert study.cases["short_A1_B2"].stat("final_potential_ratio").mean == pytest.approx(0.9 - 0.15 * 2.1, abs=1e-12)
     assert study.cases["short_A1_B2"].stat("peak_kinetic_time").mean == pytest.approx(PEAK_TIME, abs=1e-12)
@@ -250,7 +250,7 @@ def test_finding_reversed_does_not_hold(tmp_path: Path) -> None:
     def reversed_b(h, A, B, th):
         return 1.5 + 0.2 * (B - 2), 0.9 - 0.03 * (B - 2)
 
-    study = R.load_study(make_study(tmp_path, reversed_b, _b_cases(), h5=False))
+    study = R.read_study_dir(make_study(tmp_path, reversed_b, _b_cases(), h5=False))
     f = R.evaluate_findings(study)
     assert f[1].verdict == "does not hold"
     assert {c.verdict for c in f[1].comparisons} == {"does not hold"}
@@ -264,14 +264,14 @@ def test_finding_within_spread(tmp_path: Path) -> None:
     def weak_b(h, A, B, th):
         return 2.0 - 0.01 * (B - 2), 0.8 + 0.01 * (B - 2)
 
-    study = R.load_study(make_study(tmp_path, weak_b, _b_cases(), noise=0.05, h5=False))
+    study = R.read_study_dir(make_study(tmp_path, weak_b, _b_cases(), noise=0.05, h5=False))
     assert R.evaluate_findings(study)[1].verdict == "within the spread"
 
 
 def test_single_seed_marked(tmp_path: Path) -> None:
     """Reference: with one seed per case there is no spread (std undefined, ddof = 1): the sign of each difference
     decides, here all as built by holds_model, and the verdicts carry "(1 seed)"."""
-    study = R.load_study(make_study(tmp_path, holds_model, seeds=(1,), h5=False))
+    study = R.read_study_dir(make_study(tmp_path, holds_model, seeds=(1,), h5=False))
     f = R.evaluate_findings(study)
     assert [x.verdict for x in f] == ["holds (1 seed)"] * 5
     assert "(n=1)" in f[0].values
@@ -291,7 +291,7 @@ def test_failed_row_and_no_frames(tmp_path: Path) -> None:
     names = {p.name for p in res.paths}
     assert {"fig4_shape.png", "fig5_velocity_contours.png", "fig6_energies.png", "summary_table.md"} <= names
     assert any(s.startswith("skipped fig10_orientation.png") for s in res.skipped)
-    assert R.load_study(root).cases["short_A1_B2"].stat("normalized_runout").n == 3
+    assert R.read_study_dir(root).cases["short_A1_B2"].stat("normalized_runout").n == 3
     assert "| short_A1_B2 | column | 3/4 |" in (tmp_path / "figs" / "summary_table.md").read_text()
     assert res.findings[0].verdict == "holds"
 
