@@ -687,8 +687,9 @@ class _Reporter:
         if st == "failed":
             msg = f"FAILED after {outcome['attempts']} attempts: {outcome['error'].splitlines()[0][:200]}"
         else:
-            lf, hf = row.get("runout_distance", row.get("runout_radius")), row.get("deposit_height")
-            res = f"L_f = {lf:.4f} m" if isinstance(lf, float) else ""
+            tube = "runout_radius" in row
+            lf, hf = row.get("runout_radius" if tube else "runout_distance"), row.get("deposit_height")
+            res = f"{'R_f' if tube else 'L_f'} = {lf:.4f} m" if isinstance(lf, float) else ""
             res += f"  H_f = {hf:.4f} m" if isinstance(hf, float) else ""
             wall = f"{row.get('wall_time_s') or 0.0:.1f} s"
             msg = f"{'(already done) ' if st == 'skipped' else ''}{row.get('device')}  {wall}  {res}"
