@@ -3,7 +3,8 @@
 the series, orientation histograms, velocity fields and metrics (no frames, no per-particle constants), which is
 all ``sqwarp report`` reads. For carrying a study back from a GPU machine (transfers are limited to 64 MiB).
 
-    python bench/study_slim.py STUDY_DIR DEST
+    python bench/study_slim.py STUDY_DIR DEST              # what sqwarp report needs (tables, logs, slim result.h5)
+    python bench/study_slim.py STUDY_DIR DEST --results    # what results/ keeps: tables, findings, figures, summaries
 """
 
 from __future__ import annotations
@@ -36,12 +37,21 @@ def slim_result(src: Path, dst: Path) -> None:
                     gs[k].attrs[ak] = av
 
 
-def main(src: str, dst: str) -> int:
+def main(src: str, dst: str, results: bool = False) -> int:
     s, d = Path(src), Path(dst)
     d.mkdir(parents=True, exist_ok=True)
-    for f in ("study.csv", "study_mean.csv", "study.json", "study.toml", "findings.md"):
+    for f in ("study.csv", "study_mean.csv", "study.json", "study.toml", "findings.md", "findings.json"):
         if (s / f).exists():
             shutil.copy2(s / f, d / f)
+    if results:
+        if (s / "report").exists():
+            shutil.copytree(s / "report", d / "report", dirs_exist_ok=True)
+        for summ in sorted(s.glob("runs/*/seed*/summary.json")):
+            od = d / summ.parent.relative_to(s)
+            od.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(summ, od / "summary.json")
+        print(f"tables, findings, figures and summaries copied from {s} to {d}")
+        return 0
     if (s / "logs").exists():
         shutil.copytree(s / "logs", d / "logs", dirs_exist_ok=True)
     n = 0
@@ -58,4 +68,4 @@ def main(src: str, dst: str) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(*sys.argv[1:3]))
+    sys.exit(main(sys.argv[1], sys.argv[2], results="--results" in sys.argv[3:]))

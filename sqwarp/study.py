@@ -627,7 +627,7 @@ def aggregate(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
 
 def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
     cols = list(dict.fromkeys(k for r in rows for k in r))
-    tmp = path.with_suffix(".csv.tmp")
+    tmp = path.with_suffix(f".csv.{os.getpid()}.tmp")
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
         w.writeheader()
@@ -645,7 +645,7 @@ def write_tables(study: Study) -> tuple[list[dict[str, Any]], list[dict[str, Any
     _write_csv(study.out / "study.csv", rows)
     _write_csv(study.out / "study_mean.csv", agg)
     doc = {"study": study.name, "varying": study.varying, "seeds": study.seeds, "rows": rows, "aggregate": agg}
-    tmp = study.out / "study.json.tmp"
+    tmp = study.out / f"study.json.{os.getpid()}.tmp"
     tmp.write_text(json.dumps(doc, indent=1, default=float))
     os.replace(tmp, study.out / "study.json")
     return rows, agg
@@ -734,15 +734,20 @@ def run_study(
     executor: LocalExecutor | DaskExecutor | None = None,
     progress: bool = True,
     only: Iterable[str] | None = None,
+    tables_only: bool = False,
 ) -> StudyResult:
     """Run (or continue) a study: validate everything, then run every unfinished case and seed, then write the
-    tables. ``only``: case names to run (the others keep their state and rows). Raises StudyError on bad input
-    before anything is written."""
+    tables. ``only``: case names to run (the others keep their state and rows); ``tables_only``: run nothing, only
+    rewrite the tables from the run directories as they are (e.g. after copying in runs made elsewhere). Raises
+    StudyError on bad input before anything is written."""
     study = load_study(study_file, out)
     check_study_dir(study)
     names = set(only) if only is not None else None
     if names is not None and (unknown := names - {c.name for c in study.cases}):
         raise StudyError(f"--only: no such case: {', '.join(sorted(unknown))}")
+    if tables_only:  # no run, no lock: the tables are a function of the run directories
+        rows, agg = write_tables(study)
+        return StudyResult(out=study.out, rows=rows, aggregate=agg, failed=sum(r["status"] != "done" for r in rows))
     executor = executor or LocalExecutor()
     study.out.mkdir(parents=True, exist_ok=True)
     lock = _lock(study.out)
@@ -781,6 +786,9 @@ def add_study_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--per-gpu", type=int, default=1, help="local workers sharing one GPU (default 1)")
     p.add_argument("--workers", type=int, default=None, help="local CPU workers (default: the number of cores)")
     p.add_argument("--only", nargs="+", default=None, help="run only these cases")
+    p.add_argument(
+        "--tables-only", action="store_true", help="run nothing: rewrite the tables from the run directories"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -789,8 +797,11 @@ def study_main(args: argparse.Namespace) -> int:
     try:
         if args.per_gpu < 1 or (args.workers is not None and args.workers < 1):
             raise StudyError("--per-gpu and --workers must be at least 1")
-        executor = DaskExecutor(args.dask) if args.dask else LocalExecutor(args.device, args.per_gpu, args.workers)
-        res = run_study(args.study_file, args.out, executor=executor, progress=not args.quiet, only=args.only)
+        if args.tables_only:
+            res = run_study(args.study_file, args.out, tables_only=True)
+        else:
+            ex = DaskExecutor(args.dask) if args.dask else LocalExecutor(args.device, args.per_gpu, args.workers)
+            res = run_study(args.study_file, args.out, executor=ex, progress=not args.quiet, only=args.only)
     except StudyError as exc:
         print(f"sqwarp: error: {exc}", file=sys.stderr)
         return 2
@@ -798,8 +809,9 @@ def study_main(args: argparse.Namespace) -> int:
         print(f"\nsqwarp: study interrupted; run the same command again to continue ({args.out})", file=sys.stderr)
         return 130
     done = sum(r["status"] == "done" for r in res.rows)
-    print(f"{done}/{len(res.rows)} runs done, {res.failed} failed: {res.out / 'study.csv'}, {res.out / 'study.json'}")
-    return 0 if res.failed == 0 else 1
+    failed = sum(r["status"] == "failed" for r in res.rows)
+    print(f"{done}/{len(res.rows)} runs done, {failed} failed: {res.out / 'study.csv'}, {res.out / 'study.json'}")
+    return 0 if res.failed == 0 or args.tables_only else 1
 
 
 __all__ = [

@@ -153,6 +153,23 @@ def test_study_rerun_skips_finished_runs(tiny_study, capsys):
     assert json.loads((res.out / "study.json").read_text())["rows"] == json.loads(json.dumps(res.rows, default=float))
 
 
+def test_slim_copy_is_a_finished_study(tiny_study, tmp_path):
+    """A study directory carried between machines as slim runs (bench/study_slim.py: summary.json and a result.h5
+    without frames) is a finished study: ``--tables-only`` rebuilds the same rows from it (the reference is the
+    original study's table), and running the study there runs nothing."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    import study_slim
+
+    p, res = tiny_study
+    study_slim.main(str(res.out), str(tmp_path / "slim"))
+    (tmp_path / "slim" / "study.json").unlink()
+    assert main(["study", str(p), "--out", str(tmp_path / "slim"), "--tables-only"]) == 0
+    rows = json.loads((tmp_path / "slim" / "study.json").read_text())["rows"]
+    assert rows == json.loads(json.dumps(res.rows, default=float))
+    assert main(["study", str(p), "--out", str(tmp_path / "slim"), "--device", "cpu", "--quiet"]) == 0
+    assert not list((tmp_path / "slim" / "runs").rglob("checkpoint.h5"))
+
+
 def test_study_refuses_a_directory_of_another_config(tiny_study, tmp_path, capsys):
     """A study directory whose runs were made with another config (here case mu0.6 asked again with friction 0.5) is
     refused before anything runs (exit 2), naming the case, the seed and the key; the runs are untouched."""
