@@ -124,7 +124,9 @@ def main() -> None:
     ap.add_argument("--out", default="bench/results", help="directory for the JSON")
     ap.add_argument("--ptx-version", default="9.0", help="PTX .version for ptxas ('' keeps NVRTC's)")
     args = ap.parse_args()
-    wp.config.quiet = True
+    from sqwarp._warp import quiet_warp
+
+    quiet_warp()  # no banner or module-load lines, on any Warp version
     wp.init()
     from sqwarp.kernels.contact_step import ACTIVE_BLOCK_DIM, make_compacted_contact_kernels
     from sqwarp.kernels.narrowphase import NarrowphaseSettings

@@ -44,7 +44,7 @@ case "$1" in
   tests_par)
     # the whole suite in one pytest, its tests spread over JOBS processes (pytest-xdist is on the GPU image; the
     # kernel cache is shared safely, Warp renames finished builds into place), within TEST_TIMEOUT seconds
-    python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print('cpu available', wp.is_cpu_available())" \
+    python3 -c "from sqwarp._warp import quiet_warp; quiet_warp(); import warp as wp; wp.init(); print('cpu available', wp.is_cpu_available())" \
       | tee "$OUT/pytest_cuda.log"
     timeout ${TEST_TIMEOUT:-540} python3 -m pytest -n ${JOBS:-12} --dist load -q -rfEs --tb=short -p no:cacheprovider \
       --durations=40 --junitxml="$OUT/junit.xml" --device cuda ${2:-tests} >> "$OUT/pytest_cuda.log" 2>&1

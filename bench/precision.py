@@ -128,7 +128,9 @@ def main() -> None:
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
     args = ap.parse_args()
 
-    wp.config.quiet = True
+    from sqwarp._warp import quiet_warp
+
+    quiet_warp()  # no banner or module-load lines, on any Warp version
     wp.init()
     dev = wp.get_device(args.device)
     variants = [("float32", NarrowphaseSettings()), ("float64", NarrowphaseSettings())]

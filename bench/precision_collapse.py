@@ -59,7 +59,9 @@ def main() -> None:
     ap.add_argument("--config", default=None, help="config file (default: the embedded demo)")
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
     args = ap.parse_args()
-    wp.config.quiet = True
+    from sqwarp._warp import quiet_warp
+
+    quiet_warp()  # no banner or module-load lines, on any Warp version
     wp.init()
     if args.config:
         base = load_config(args.config).to_dict()

@@ -332,7 +332,9 @@ def time_example_dem(path: str | None, device: str, frames: int = 60) -> dict:
         spec.loader.exec_module(mod)
     with wp.ScopedDevice(device):
         ex = mod.Example(stage_path=None)
-        wp.config.quiet = True
+        from sqwarp._warp import quiet_warp
+
+        quiet_warp()  # no banner or module-load lines, on any Warp version
         for _ in range(5):
             ex.step()
         wp.synchronize_device(device)
@@ -398,7 +400,9 @@ def main() -> None:
         help="also time Warp's example_dem.py (optionally the path of the file)",
     )
     args = ap.parse_args()
-    wp.config.quiet = True
+    from sqwarp._warp import quiet_warp
+
+    quiet_warp()  # no banner or module-load lines, on any Warp version
     wp.init()
     os.makedirs(args.out, exist_ok=True)
     rows = []

@@ -3,13 +3,23 @@
 
 Exit status: 0 on success, 2 on bad input (invalid config, non-empty output directory, unknown device; with
 ``--resume``: nothing to resume, a config other than the run's own, ``--overwrite`` too), 1 when the simulation
-failed (non-finite state; the last checkpoint is kept). ``--resume`` of a finished run prints its result and
-exits 0 without changing anything (``demo --resume`` renders its PNGs only if it has none).
+failed (non-finite state; the last checkpoint is kept), 130 when interrupted (Ctrl-C). ``--resume`` of a
+finished run prints its result and exits 0 without changing anything (``demo --resume`` renders its PNGs only if
+it has none).
+
+Ctrl-C during ``run``/``demo``: during the collapse, the run stops at the end of the current block, writes a
+checkpoint of that state and prints the command that resumes it (exactly); a second Ctrl-C stops at once, keeping
+the last periodic checkpoint. During deposition there is no checkpoint yet: the message says so, and the run must
+be started again (``--overwrite``). Exit status 130 either way, without a traceback.
+
+Warp's banner, module-load lines and, on a machine without an NVIDIA driver, its "could not find or load the
+NVIDIA CUDA driver" line are not shown (:mod:`sqwarp._warp`); ``SQWARP_WARP_VERBOSE=1`` shows them.
 """
 
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from importlib import resources
 from pathlib import Path
@@ -61,12 +71,10 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``sqwarp`` console script."""
     args = _parser().parse_args(argv)
-    import os
-
-    import warp as wp
+    from sqwarp._warp import init_warp, quiet_warp
 
     # Warp's start-up banner and module-load lines are noise on the command line (SQWARP_WARP_VERBOSE=1 keeps them)
-    wp.config.quiet = not os.environ.get("SQWARP_WARP_VERBOSE")
+    quiet_warp()
     from sqwarp.config import ConfigError
     from sqwarp.render import RenderError
     from sqwarp.runner import RunDirError
@@ -101,9 +109,13 @@ def main(argv: list[str] | None = None) -> int:
         else:
             cfg_src = args.config
             out = args.out
+        from sqwarp.config import load_config
+
+        cfg = load_config(cfg_src)  # bad input stops here, before Warp starts
+        init_warp(args.device)  # before run()'s own wp.init(): no CUDA-driver warning where the CPU runs
         try:
             res = run(
-                cfg_src,
+                cfg,
                 out=out,
                 device=args.device,
                 resume=args.resume,
@@ -135,6 +147,68 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, RunDirError, RenderError, FileNotFoundError) as exc:
         print(f"sqwarp: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:
+        if args.command in ("study", "report"):
+            raise
+        print(_interrupted_message(args, exc), file=sys.stderr)
+        return 130
+
+
+def _rerun_command(args: argparse.Namespace, out: Path, flag: str) -> str:
+    """The ``sqwarp run|demo`` command line that resumes (``flag="--resume"``) or restarts (``"--overwrite"``)
+    the interrupted run in ``out``."""
+    cmd = ["sqwarp", args.command] + ([args.config] if args.command == "run" else [])
+    cmd += ["--out", str(out)] + (["--device", args.device] if args.device else []) + [flag]
+    return shlex.join(cmd)
+
+
+def _interrupted_message(args: argparse.Namespace, exc: KeyboardInterrupt) -> str:
+    """The one line printed on Ctrl-C: where the run stopped and the command that continues it."""
+    from sqwarp.runner import RunInterrupted, run_state
+
+    if args.command == "render":
+        return "\nsqwarp: interrupted"
+    if isinstance(exc, RunInterrupted):
+        if exc.time is not None:
+            return (
+                f"sqwarp: interrupted at t = {exc.time:.4g} s; checkpoint written; resume with: "
+                f"{_rerun_command(args, exc.out, '--resume')}"
+            )
+        return (
+            f"sqwarp: interrupted during {exc.phase}, before the first checkpoint: nothing to resume; the run "
+            f"must be started again: {_rerun_command(args, exc.out, '--overwrite')}"
+        )
+    # a second Ctrl-C, or one outside the deposition and the collapse loop: tell from the run directory
+    out = Path(args.out) if args.out else None
+    if out is None:
+        try:
+            from sqwarp.config import load_config
+
+            out = Path("runs") / load_config(args.config).sections["run"]["name"]
+        except Exception:
+            return "\nsqwarp: interrupted"
+    state = run_state(out)
+    if state == "partial":
+        try:
+            from sqwarp.io.h5 import read_checkpoint_meta
+
+            at = f" (t = {float(read_checkpoint_meta(out / 'checkpoint.h5')['time']):.4g} s)"
+        except Exception:
+            at = ""
+        return (
+            f"\nsqwarp: interrupted; the last checkpoint{at} is kept; resume with: "
+            f"{_rerun_command(args, out, '--resume')}"
+        )
+    if state == "finished":
+        return f"\nsqwarp: interrupted; the run in {out} is finished; render it with: sqwarp render {out}"
+    if state == "incomplete":
+        return (
+            f"\nsqwarp: interrupted before the first checkpoint: nothing to resume in {out}; the run must be started "
+            f"again: {_rerun_command(args, out, '--overwrite')}"
+        )
+    if state == "missing" and args.command in ("run", "demo"):
+        return "\nsqwarp: interrupted before the run wrote anything; run the same command again"
+    return "\nsqwarp: interrupted"
 
 
 if __name__ == "__main__":

@@ -433,9 +433,11 @@ def execute_task(task: Mapping[str, Any] | Task, env: Mapping[str, str] | None =
 
 def worker_main(spec_path: str) -> int:
     """Entry of a worker process: run one task (JSON file written by :func:`_run_worker`). Exit 0 on success."""
+    from sqwarp._warp import init_warp
     from sqwarp.runner import run
 
     spec = json.loads(Path(spec_path).read_text())
+    init_warp(spec["device"] or None)  # quiet, and no CUDA-driver warning in the logs of CPU workers
     print(f"worker pid {os.getpid()}: {spec['case']} seed {spec['seed']} -> {spec['out']}", flush=True)
     try:
         res = run(spec["config"], out=spec["out"], device=spec["device"] or None, resume=spec["resume"], progress=False)
@@ -457,7 +459,7 @@ def visible_gpus() -> list[str]:
     env = os.environ.get("CUDA_VISIBLE_DEVICES")
     if env is not None:
         return [g.strip() for g in env.split(",") if g.strip() and g.strip() != "-1"]
-    code = "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.get_cuda_device_count())"
+    code = "from sqwarp._warp import init_warp; import warp as wp; init_warp(None); print(wp.get_cuda_device_count())"
     try:
         r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
         n = int(r.stdout.strip().splitlines()[-1])

@@ -27,7 +27,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 def device(request: pytest.FixtureRequest) -> str:
     import warp as wp
 
-    wp.config.quiet = True
+    from sqwarp._warp import quiet_warp
+
+    quiet_warp()  # no banner or module-load lines, on any Warp version
     if request.config.getoption("--warp-debug"):
         wp.config.mode = "debug"
     wp.init()
