@@ -209,6 +209,7 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
         "series_interval": (POS, 0.005, "time between /series samples [s]"),
         "vtk": (_bool, True, "write vtk/particles_NNNNNN.vtp and particles.pvd"),
         "vtk_meshes": (_bool, False, "also write superquadric surface meshes (vtk/mesh_NNNNNN.vtp)"),
+        "vtk_contacts": (_bool, False, "also write the contact network (vtk/contacts_NNNNNN.vtp, a line per pair)"),
         "render_times": (_list(NONNEG), (0.1, 0.25), "times after gate removal for velocity snapshots [s]"),
         "checkpoint_interval": (POS, 0.05, "time between checkpoint.h5 updates [s]"),
     },
@@ -334,9 +335,22 @@ def load_config(source: str | Path | Mapping[str, Any]) -> Config:
 
 
 def validate(raw: Mapping[str, Any], *, source_text: str | None = None) -> Config:
-    """Validate a parsed TOML document (see :func:`load_config`)."""
+    """Validate a parsed TOML document (see :func:`load_config`).
+
+    A run config must have a ``[run]`` table (its keys may all take their defaults, ``[run]`` alone is enough): an
+    empty file, a file of comments or one without ``[run]`` (e.g. a study file, with its ``[study]`` table, or a
+    mistyped file name's contents) raises :class:`ConfigError` naming ``run``, for TOML files, TOML text and dicts
+    alike (every shipped config and every config dict of the tests has one)."""
     if not isinstance(raw, Mapping):
         raise ConfigError("<root>", "expected a table")
+    if "run" not in raw:
+        if not raw:
+            why = "the config is empty"
+        elif "study" in raw:
+            why = "this is a study file ([study] table): run it with `sqwarp study`"
+        else:
+            why = f"no [run] table (tables given: {', '.join(sorted(map(str, raw)))})"
+        raise ConfigError("run", f"required: a run config starts with a [run] table; {why}")
     sections: dict[str, dict[str, Any]] = {}
     for sec in raw:
         if sec not in SCHEMA and sec != "particles":

@@ -55,6 +55,68 @@ class RunAborted(RuntimeError):
     """Raised by the ``abort_after_checkpoints`` testing aid of :func:`run`."""
 
 
+class RunInterrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) stopped :func:`run` (a :class:`KeyboardInterrupt`, so code that catches that still does).
+
+    Attributes:
+        out: the run directory.
+        phase: ``"deposition"``: stopped before the first checkpoint (nothing to resume; the run must be started
+            again, with ``overwrite``); ``"collapse"``: a checkpoint of the state at the end of the last completed
+            block was written (resumable, exactly).
+        time: the simulated time of that checkpoint [s] (None for ``"deposition"``).
+    """
+
+    def __init__(self, out: str | Path, phase: str, time: float | None = None) -> None:
+        self.out, self.phase, self.time = Path(out), phase, time
+        if time is None:
+            super().__init__(f"interrupted during {phase}, before the first checkpoint ({self.out})")
+        else:
+            super().__init__(f"interrupted at t = {time:.6g} s; checkpoint written ({self.out})")
+
+
+class _DeferredInterrupt:
+    """Context of the collapse loop of :func:`run`: a first Ctrl-C (SIGINT) only sets ``requested``, and the loop
+    writes a checkpoint at the end of the current block and raises :class:`RunInterrupted`, so the checkpoint
+    holds a consistent state; a second Ctrl-C raises :class:`KeyboardInterrupt` at once (the previous checkpoint
+    stays). Active only in the main thread and where SIGINT has Python's default handler (the handler is restored
+    on exit); elsewhere ``requested`` stays False and Ctrl-C behaves as it did before."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._prev = None
+
+    def __enter__(self) -> _DeferredInterrupt:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+                self._prev = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        import signal
+        import sys
+
+        if self.requested:
+            signal.signal(signal.SIGINT, self._prev)
+            self._prev = None
+            raise KeyboardInterrupt
+        self.requested = True
+        sys.stderr.write(
+            "\nsqwarp: interrupt: stopping at the end of the current block to write a checkpoint "
+            "(Ctrl-C again to stop at once)\n"
+        )
+        sys.stderr.flush()
+
+    def __exit__(self, *exc) -> None:
+        if self._prev is not None:
+            import signal
+
+            signal.signal(signal.SIGINT, self._prev)
+            self._prev = None
+
+
 class RunDirError(ValueError):
     """The run directory cannot be used as asked: it exists and is not empty (and neither resume nor overwrite was
     asked for), there is nothing to resume in it, or resume and overwrite were both asked for."""
@@ -91,7 +153,9 @@ def default_device() -> str:
     """``cuda:0`` when a CUDA device is present, else ``cpu``."""
     import warp as wp
 
-    wp.config.quiet = True
+    from sqwarp._warp import quiet_warp
+
+    quiet_warp()
     wp.init()
     return "cuda:0" if wp.is_cuda_available() else "cpu"
 
@@ -239,15 +303,27 @@ def _stored_config_source(out: Path) -> tuple[dict | None, Path | None]:
     return None, None
 
 
+def _resolved(d: dict) -> dict:
+    """A stored config resolved again by this version's schema, so that a key added since (with its default)
+    does not count as a difference; as stored where it no longer validates (a key removed since, a prepared
+    file moved away), so that the difference shows."""
+    try:
+        return load_config(d).to_dict()
+    except ConfigError:
+        return d
+
+
 def stored_config(out: str | Path) -> dict | None:
     """The resolved config of the run in directory ``out`` (a dict as ``Config.to_dict()`` gives), or None when it
     has none. Read from the checkpoint meta (``"config"``, resolved TOML), else from ``summary.json["config"]``
-    (a finished run), else from the ``config`` attribute of ``result.h5`` (checkpoints of older versions).
+    (a finished run), else from the ``config`` attribute of ``result.h5`` (checkpoints of older versions); keys
+    this version added take their defaults.
 
     Raises:
         RunDirError: ``out/checkpoint.h5`` exists but cannot be read as a checkpoint.
     """
-    return _stored_config_source(Path(out))[0]
+    own = _stored_config_source(Path(out))[0]
+    return None if own is None else _resolved(own)
 
 
 def _check_resume(cfg: Config, out: Path, *, resume: bool, overwrite: bool) -> RunResult | None:
@@ -259,7 +335,7 @@ def _check_resume(cfg: Config, out: Path, *, resume: bool, overwrite: bool) -> R
         return None
     own, source = _stored_config_source(out)
     if own is not None:
-        diffs = config_differences(own, cfg)
+        diffs = config_differences(_resolved(own), cfg)
         if diffs:
             raise ConfigMismatchError(source, diffs)
     if state != "finished":
@@ -338,6 +414,45 @@ def _sample(solver, state, model, semi_min: np.ndarray, diag0: tuple[int, int]) 
         "deposit_kinetic_energy": float(np.sum(ke_p[dep])),
     }
     return sample, pairs, {"fn": fn}
+
+
+def _particle_loads(solver, state) -> tuple[np.ndarray, np.ndarray]:
+    """Net contact + wall force [N] and torque about the centre [N m] on each particle in the current state,
+    float32 (N, 3), world frame, gravity excluded (for the VTK frames).
+
+    The solver's accumulators ``state.f``/``state.t`` are cleared by the integrator at the end of every step, so
+    after a step they hold nothing: the loads are evaluated here as the next step would (the contact stage and
+    the wall kernel with a zero time increment: tangential springs as stored, damping from the current
+    velocities), and every array of the state, the contacts and the walls that the evaluation writes is restored
+    afterwards, so the run continues bitwise as without it (``tests/test_vtk_shapes.py``)."""
+    import warp as wp
+
+    from sqwarp.kernels.walls import launch_wall_forces
+
+    arrays = {a.ptr: a for a in solver._persistent_arrays(state) if a.size}
+    for obj in (state, solver.contacts, solver.walls):
+        arrays.update({a.ptr: a for a in vars(obj).values() if isinstance(a, wp.array) and a.size})
+    saved = [(a, wp.clone(a)) for a in arrays.values()]
+    state.f.zero_()
+    state.t.zero_()
+    solver._pair_contacts(state, 0.0)
+    launch_wall_forces(solver._wall_kernel, solver.model, state, solver.walls, solver.law_pw, 0.0)
+    f, t = state.f.numpy().copy(), state.t.numpy().copy()  # copies: on the CPU numpy() is a view of the array
+    for a, s in saved:
+        wp.copy(a, s)
+    return f, t
+
+
+def _current_walls(solver) -> list:
+    """The model's walls with their current positions and on/off state (the device's, which moving walls and
+    the gate removal change), for :func:`sqwarp.io.vtk.wall_surfaces`."""
+    from dataclasses import replace
+
+    walls = solver.model.walls
+    if not walls:
+        return []
+    pts, act = solver.walls.point.numpy(), solver.walls.active.numpy()
+    return [replace(w, point=tuple(map(float, p)), active=bool(a)) for w, p, a in zip(walls, pts, act)]
 
 
 def _final_metrics(cfg: Config, model, state, pairs: np.ndarray, E_p0: float, prep_report: dict) -> dict:
@@ -482,8 +597,23 @@ def _initial_particles(cfg: Config, device: str, outp: Path, bar, dt: float):
         w = np.array([p.angular_velocity for p in ps])
         return x, q, v, w, {"particle_count": len(ps)}
 
+    from sqwarp.progress import estimate_stop_time
+
+    dep = cfg.sections["deposition"]
+    seen: list[str] = []
+    hist: tuple[list, list] = ([], [])
+
     def dep_progress(stage, t, t_max, ratio):
-        bar.update("deposition", t, t_max, int(t / dt), f"{stage}: KE/PE = {ratio:.1e}")
+        if stage not in seen:  # a new stage: announce it once, restart its ETA samples
+            seen.append(stage)
+            bar.phase(f"[deposition {len(seen)}/{len(DEPOSITION_STAGES)}] {DEPOSITION_STAGES.get(stage, stage)}")
+            hist[0].clear()
+            hist[1].clear()
+        hist[0].append(t)
+        hist[1].append(ratio)
+        t_stop = estimate_stop_time(t, t_max, hist[0], hist[1], dep["ke_ratio"], dep["min_time"])
+        label = f"deposition {len(seen)}/{len(DEPOSITION_STAGES)}"
+        bar.update(label, t, t_max, int(round(t / dt)), f"KE/PE = {ratio:.1e}", t_stop=t_stop)
 
     src = cfg.sections["column"]["prepared"] if cfg.sections["run"]["kind"] == "column" else ""
     sh = column_shape(cfg)
@@ -494,6 +624,7 @@ def _initial_particles(cfg: Config, device: str, outp: Path, bar, dt: float):
             raise ConfigError("column.prepared", f"{src} holds particles of another shape than [shape]")
         report = json.loads(pc.meta.get("report", "{}")) | {"prepared_from": str(src)}
         prep = Prepared(x=pc.x, q=pc.q, v=pc.v, w=pc.w, report=report)
+        bar.phase(f"[deposition] none: the prepared column of {src} ({len(pc.x)} particles)")
     else:
         prep = deposit(cfg, device, progress=dep_progress)
     bar.done()
@@ -509,6 +640,25 @@ def _initial_particles(cfg: Config, device: str, outp: Path, bar, dt: float):
         {"report": json.dumps(prep.report), "config": cfg.to_toml()},
     )
     return prep.x, prep.q, prep.v, prep.w, prep.report
+
+
+#: Announcements of the deposition stages (the stage names of :func:`sqwarp.scene.column.deposit`).
+DEPOSITION_STAGES = {
+    "settle (locked, frictionless)": "frictionless settling, rotations locked",
+    "settle after trim (locked, frictionless)": "trimmed to the target height; frictionless settling, rotations locked",
+    "settle (free, frictional)": "rotations free, friction on: settling to equilibrium",
+}
+
+
+def _gate_message(cfg: Config) -> str | None:
+    """The announcement of :func:`_remove_gate` (None: explicit particles, nothing to remove)."""
+    if cfg.particles:
+        return None
+    if cfg.sections["run"]["kind"] == "tube":
+        return f"[tube] lifted at {cfg.sections['tube']['lift_speed']:g} m/s from t = 0 s"
+    if cfg.sections["column"]["gate"] == "delete":
+        return "[gate] removed at t = 0 s"
+    return f"[gate] lifted at {cfg.sections['column']['gate_speed']:g} m/s from t = 0 s"
 
 
 def _remove_gate(cfg: Config, solver) -> None:
@@ -573,12 +723,13 @@ def run(
     import warp as wp
 
     import sqwarp
+    from sqwarp._warp import quiet_warp
     from sqwarp.io.h5 import ResultWriter, write_checkpoint
     from sqwarp.io.vtk import VtkSeries
     from sqwarp.progress import Progress
 
     device = device or default_device()
-    wp.config.quiet = True
+    quiet_warp()
     wp.init()
     try:
         wp.get_device(device)
@@ -600,11 +751,17 @@ def run(
         wall_before = float(meta.get("wall_time_s", 0.0))  # wall time of the earlier sessions, to the checkpoint
         stopped = meta.get("stop_reason")  # set in the final checkpoint: nothing left to simulate
     else:
-        x, q, v, w, prep_report = _initial_particles(cfg, device, outp, bar, dt)
+        try:
+            x, q, v, w, prep_report = _initial_particles(cfg, device, outp, bar, dt)
+        except KeyboardInterrupt:
+            bar.done()
+            raise RunInterrupted(outp, "deposition") from None
         model, state, solver = _build_collapse(cfg, device, x, q, v, w)
         step = 0
         state.time = 0.0
         _remove_gate(cfg, solver)
+        if _gate_message(cfg):
+            bar.phase(_gate_message(cfg))
         from sqwarp.kernels.integrate import energies
 
         E_p0 = energies(model, state, solver.deterministic)["potential"]
@@ -632,7 +789,8 @@ def run(
         series_names=SERIES_NAMES,
         mode="a" if resuming else "w",
     )
-    vtk = VtkSeries(outp / "vtk", resume=resuming) if cfg.sections["output"]["vtk"] else None
+    box = ((0.0, 0.0, 0.0), tuple(cfg.sections["domain"]["size"]))
+    vtk = VtkSeries(outp / "vtk", resume=resuming, box=box) if cfg.sections["output"]["vtk"] else None
     if resuming:
         writer.truncate_after(state.time)
         if vtk is not None:
@@ -644,7 +802,9 @@ def run(
     Lx, _, Lz = cfg.sections["domain"]["size"]
     cell = 2.0 * float(semi_min.min()) * 2.0  # about two particle sizes per velocity-field cell
 
-    def write_frame():
+    def write_frame(contacts: tuple[np.ndarray, np.ndarray] | None = None):
+        """result.h5 frame, orientation histogram, velocity field, VTK frame (with the walls, the particle loads and,
+        with ``output.vtk_contacts``, ``contacts``: the sample's touching pairs and normal forces [N])."""
         xs, qs, vs, ws = (a.numpy() for a in (state.x, state.q, state.v, state.w))
         k = writer.frame_count
         writer.append_frame(state.time, xs, qs, vs, ws)
@@ -662,6 +822,8 @@ def run(
             )
             writer.write_group_arrays("velocity_field", {f"t_{state.time:.4f}": spd, "x_edges": xe, "z_edges": ze})
         if vtk is not None:
+            out_cfg = cfg.sections["output"]
+            force, torque = _particle_loads(solver, state)
             vtk.write(
                 state.time,
                 xs,
@@ -670,7 +832,11 @@ def run(
                 model.exponents.numpy(),
                 vs,
                 ws,
-                meshes=cfg.sections["output"]["vtk_meshes"],
+                meshes=out_cfg["vtk_meshes"],
+                force=force,
+                torque=torque,
+                walls=_current_walls(solver),
+                contacts=contacts if out_cfg["vtk_contacts"] else None,
             )
 
     n_ck = [0]
@@ -703,53 +869,78 @@ def run(
             raise RunAborted(f"aborted after {n_ck[0]} checkpoints at t = {state.time:.6g} s")
 
     diag0 = (solver.diagnostics.narrow_failures, solver.diagnostics.narrow_fallbacks)
+    extra = None  # the last sample's contact data ({"fn": normal forces}), for the VTK contact network
     if not resuming:
         solver.evaluate_contacts(state)
-        s, pairs, _ = _sample(solver, state, model, semi_min, diag0)
+        s, pairs, extra = _sample(solver, state, model, semi_min, diag0)
         series.append(s)
-        write_frame()
+        write_frame((pairs, extra["fn"]))
         checkpoint(pairs)
     rest = cfg.sections["rest"]
     t_end = sched["end"] * dt
+    from sqwarp.progress import estimate_stop_time
+
+    ke_rest = rest["ke_ratio"] * max(E_p0, 1e-300)  # the rest criterion's threshold [J]
+    if stopped is None:
+        if cfg.particles:
+            what = f"[run] {model.particle_count} particles to t = {t_end:g} s"
+        else:
+            what = (
+                f"[collapse] {model.particle_count} particles, to rest (deposit kinetic energy < "
+                f"{rest['ke_ratio']:g} E_p0 after t = {rest['min_time']:g} s) or t = {t_end:g} s"
+            )
+        bar.phase(what + (f"; resumed from the checkpoint at t = {state.time:.4f} s" if resuming else ""))
     step0, t_loop0, t_solver = step, time.perf_counter(), 0.0
-    while stopped is None and step < sched["end"]:
-        n = min(sched["series"], sched["end"] - step)
-        t0 = time.perf_counter()
-        solver.simulate(state, n)  # returns after its last host check, i.e. synchronised
-        t_solver += time.perf_counter() - t0
-        step += n
-        state.time = step * dt  # exact multiple of dt (the solver accumulates in floating point)
-        diag = (solver.diagnostics.narrow_failures, solver.diagnostics.narrow_fallbacks)
-        s, pairs, _ = _sample(solver, state, model, semi_min, diag0)
-        diag0 = diag
-        series.append(s)
-        if step % sched["frame"] == 0 or step in sched["render"]:
-            write_frame()
-        bar.update(
-            "collapse" if not cfg.particles else "run",
-            state.time,
-            t_end,
-            step,
-            f"Z = {s['coordination_number']:.2f}",
-        )
-        if (
-            not cfg.particles
-            and state.time >= rest["min_time"]
-            and s["deposit_kinetic_energy"] < rest["ke_ratio"] * max(E_p0, 1e-300)
-        ):
-            stopped = "rest"
-            break  # before the periodic checkpoint: a checkpoint at rest is the final one, marked so
-        if step % sched["checkpoint"] == 0:
-            checkpoint(pairs)
+    with _DeferredInterrupt() as sigint:
+        while stopped is None and step < sched["end"]:
+            n = min(sched["series"], sched["end"] - step)
+            t0 = time.perf_counter()
+            solver.simulate(state, n)  # returns after its last host check, i.e. synchronised
+            t_solver += time.perf_counter() - t0
+            step += n
+            state.time = step * dt  # exact multiple of dt (the solver accumulates in floating point)
+            diag = (solver.diagnostics.narrow_failures, solver.diagnostics.narrow_fallbacks)
+            s, pairs, extra = _sample(solver, state, model, semi_min, diag0)
+            diag0 = diag
+            series.append(s)
+            if step % sched["frame"] == 0 or step in sched["render"]:
+                write_frame((pairs, extra["fn"]))
+            t_stop = None  # expected stop: rest, extrapolated from the deposit's kinetic energy (progress.py)
+            if not cfg.particles:
+                ke = series.values["deposit_kinetic_energy"]
+                t_stop = estimate_stop_time(state.time, t_end, series.values["time"], ke, ke_rest, rest["min_time"])
+            bar.update(
+                "collapse" if not cfg.particles else "run",
+                state.time,
+                t_end,
+                step,
+                f"Z = {s['coordination_number']:.2f}",
+                t_stop=t_stop,
+            )
+            if (
+                not cfg.particles
+                and state.time >= rest["min_time"]
+                and s["deposit_kinetic_energy"] < rest["ke_ratio"] * max(E_p0, 1e-300)
+            ):
+                stopped = "rest"
+                break  # before the periodic checkpoint: a checkpoint at rest is the final one, marked so
+            if step % sched["checkpoint"] == 0:
+                checkpoint(pairs)
+            if sigint.requested:  # Ctrl-C: the state at the end of this block, checkpointed, resumes exactly
+                if step % sched["checkpoint"] != 0:
+                    checkpoint(pairs)
+                writer.close()
+                bar.done()
+                raise RunInterrupted(outp, "collapse", state.time)
     stopped = stopped or "end_time"
     if pairs is None:  # resumed at the end from an older checkpoint without its sample's pairs: evaluate them
         solver.evaluate_contacts(state)
-        _, pairs, _ = _sample(solver, state, model, semi_min, diag0)
+        _, pairs, extra = _sample(solver, state, model, semi_min, diag0)
     bar.done()
     t_loop = time.perf_counter() - t_loop0
     frame_times = writer.file["frames/time"]
     if not frame_times.shape[0] or frame_times[-1] < state.time:  # the final state's frame, once
-        write_frame()
+        write_frame((pairs, extra["fn"]) if extra is not None else None)
     checkpoint(pairs, stopped)
     metrics = _final_metrics(cfg, model, state, pairs, E_p0, prep_report)
     metrics.update(energy_metrics(series.values, E_p0, state.time))

@@ -122,6 +122,26 @@ def test_stored_config_sources(finished, partial, tmp_path, device):
     assert stored_config(tmp_path / "nowhere") is None
 
 
+def test_key_added_since_is_no_difference(finished, tmp_path, device):
+    """A run made before a config key existed (its stored config lacks ``output.vtk_contacts``) resumes: the
+    stored config is resolved by this version's schema, the new key takes its default, and the run is equal to
+    the given config (reference: ``load_config(TINY)``, exact dict equality); a key changed by the user still
+    differs."""
+    old = tmp_path / "old"
+    shutil.copytree(finished.out, old)
+    arrays, meta = read_checkpoint(old / "checkpoint.h5")
+    cfg = load_config(_tiny(device)).to_dict()
+    del cfg["output"]["vtk_contacts"]
+    meta["config"] = dumps_toml(cfg)
+    write_checkpoint(old / "checkpoint.h5", arrays, meta)
+    assert stored_config(old) == load_config(_tiny(device)).to_dict()
+    assert run(_tiny(device), out=old, device=device, progress=False, resume=True).already_finished
+    changed = _tiny(device)
+    changed["material"]["friction"] = 0.25
+    with pytest.raises(ConfigMismatchError, match="material.friction"):
+        run(changed, out=old, device=device, progress=False, resume=True)
+
+
 def test_resume_needs_something_to_resume(tmp_path, device):
     """Reference: the directory states. --resume on a missing or empty directory (API: RunDirError "nothing to
     resume"; CLI: exit 2) creates nothing; on a non-empty directory without checkpoint.h5 (killed during

@@ -9,6 +9,10 @@ Layout of ``result.h5`` (the user-facing contract, ``interfaces.md``):
 - ``/series/<name>`` (S,) float64 (int64 for counts), one sample per :meth:`ResultWriter.append_series`;
 - ``/metrics`` attributes; file attributes ``sqwarp_version``, ``warp_version``, ``device``, ``config``.
 
+Every dataset carries a ``units`` (``"1"``: dimensionless) and a one-line ``description`` attribute, from the
+tables :data:`RESULT_DATASETS`, :data:`CHECKPOINT_DATASETS` and :data:`PREPARED_DATASETS`, which also generate
+the schema in ``docs/hdf5.md`` (:func:`schema_markdown`, :func:`write_schema_docs`).
+
 Crash safety: the file is written with HDF5's default (earliest) file-format bounds on purpose. With
 ``libver="latest"`` (superblock v3) HDF5 marks the file "open for write" and a killed writer leaves a file
 that cannot be reopened without ``h5clear``; with the default superblock a file flushed with ``H5Fflush``
@@ -60,6 +64,155 @@ FRAME_FIELDS: dict[str, tuple[int, ...]] = {
     "velocity": (3,),
     "angular_velocity": (3,),
 }
+
+
+class DatasetDoc(NamedTuple):
+    """What a dataset holds: ``units`` (SI, ``"1"`` for dimensionless), a one-line ``description``, and for the
+    docs its ``shape`` (N particles, T frames, S series samples, K contacts) and ``dtype``."""
+
+    units: str
+    description: str
+    shape: str
+    dtype: str
+
+
+#: The datasets of ``result.h5`` by path (``fnmatch`` patterns: ``*`` stands for a frame number or time), the
+#: single source of their ``units`` and ``description`` attributes (:class:`ResultWriter`) and of
+#: ``docs/hdf5.md`` (:func:`schema_markdown`).
+RESULT_DATASETS: dict[str, DatasetDoc] = {
+    "particles/semi_axes": DatasetDoc("m", "semi-axes (a, b, c) along the body x, y, z axes", "(N, 3)", "float64"),
+    "particles/exponents": DatasetDoc(
+        "1", "superquadric exponents (m, n): ((|x|/a)^m + (|y|/b)^m)^(n/m) + (|z|/c)^n = 1", "(N, 2)", "float64"
+    ),
+    "particles/mass": DatasetDoc("kg", "particle mass", "(N,)", "float64"),
+    "particles/inertia": DatasetDoc(
+        "kg m^2", "principal moments of inertia about the body x, y, z axes", "(N, 3)", "float64"
+    ),
+    "frames/time": DatasetDoc("s", "simulated time of each frame (0: the collapse starts)", "(T,)", "float64"),
+    "frames/position": DatasetDoc("m", "centre of mass, world frame", "(T, N, 3)", "float32"),
+    "frames/quaternion": DatasetDoc(
+        "1", "orientation, unit quaternion (x, y, z, w), body-to-world", "(T, N, 4)", "float32"
+    ),
+    "frames/velocity": DatasetDoc("m/s", "velocity of the centre of mass", "(T, N, 3)", "float32"),
+    "frames/angular_velocity": DatasetDoc("rad/s", "angular velocity, world frame", "(T, N, 3)", "float32"),
+    "series/time": DatasetDoc("s", "simulated time of each sample", "(S,)", "float64"),
+    "series/potential_energy": DatasetDoc(
+        "J", "gravitational potential energy sum m (-g . x), 0 at the origin", "(S,)", "float64"
+    ),
+    "series/kinetic_energy_translational": DatasetDoc(
+        "J", "translational kinetic energy sum m v^2 / 2", "(S,)", "float64"
+    ),
+    "series/kinetic_energy_rotational": DatasetDoc("J", "rotational kinetic energy sum w . I w / 2", "(S,)", "float64"),
+    "series/dissipated_energy": DatasetDoc(
+        "J", "energy dissipated by contact damping and friction since t = 0", "(S,)", "float64"
+    ),
+    "series/elastic_energy": DatasetDoc(
+        "J", "elastic energy stored in the particle and wall contacts", "(S,)", "float64"
+    ),
+    "series/wall_work": DatasetDoc("J", "work done on the particles by moving walls since t = 0", "(S,)", "float64"),
+    "series/contact_count": DatasetDoc("1", "touching particle pairs K", "(S,)", "int64"),
+    "series/wall_contact_count": DatasetDoc("1", "touching particle-wall contacts", "(S,)", "int64"),
+    "series/coordination_number": DatasetDoc(
+        "1", "mean contacts per particle 2 K / N (walls not counted)", "(S,)", "float64"
+    ),
+    "series/mean_normal_force": DatasetDoc(
+        "N", "mean normal-force magnitude over the touching pairs", "(S,)", "float64"
+    ),
+    "series/max_overlap_ratio": DatasetDoc(
+        "1", "largest pair overlap / the smaller of the two particles' smallest semi-axes", "(S,)", "float64"
+    ),
+    "series/newton_failures": DatasetDoc(
+        "1", "narrow-phase solves failed (after the fallback) since the previous sample", "(S,)", "int64"
+    ),
+    "series/newton_fallbacks": DatasetDoc(
+        "1", "narrow-phase homotopy fallbacks run since the previous sample", "(S,)", "int64"
+    ),
+    "series/deposit_kinetic_energy": DatasetDoc(
+        "J",
+        "kinetic energy (translational + rotational) of the deposit, the largest contact cluster",
+        "(S,)",
+        "float64",
+    ),
+    "orientation/frame_*": DatasetDoc(
+        "1", "particles per 10-degree bin of long-axis angle in the x-z plane (from +x), frame NNNNNN", "(18,)", "int64"
+    ),
+    "orientation/edges_deg": DatasetDoc("deg", "bin edges of the orientation histograms, 0 to 180", "(19,)", "float64"),
+    "velocity_field/t_*": DatasetDoc(
+        "m/s", "mean particle speed per x-z cell at the time in the name [s], NaN where empty", "(nz, nx)", "float64"
+    ),
+    "velocity_field/x_edges": DatasetDoc("m", "cell edges along x of the velocity fields", "(nx + 1,)", "float64"),
+    "velocity_field/z_edges": DatasetDoc("m", "cell edges along z of the velocity fields", "(nz + 1,)", "float64"),
+}
+#: The datasets of ``checkpoint.h5`` (``p*``: the solver's persistent arrays, in ``Solver._persistent_arrays``
+#: order, internal).
+CHECKPOINT_DATASETS: dict[str, DatasetDoc] = {
+    "x": DatasetDoc("m", "centre of mass, world frame", "(N, 3)", "float32"),
+    "q": DatasetDoc("1", "orientation, unit quaternion (x, y, z, w), body-to-world", "(N, 4)", "float32"),
+    "v": DatasetDoc("m/s", "velocity of the centre of mass", "(N, 3)", "float32"),
+    "w": DatasetDoc("rad/s", "angular velocity, world frame", "(N, 3)", "float32"),
+    "sample_pairs": DatasetDoc(
+        "1", "particle indices of the touching pairs at the checkpoint's sample", "(K, 2)", "int64"
+    ),
+    "p*": DatasetDoc(
+        "various", "solver persistent array (internal: state, contact histories, pair list)", "...", "..."
+    ),
+}
+#: The datasets of ``prepared.h5`` (the deposited column, as deposited: float32 from a run).
+PREPARED_DATASETS: dict[str, DatasetDoc] = {
+    **{k: CHECKPOINT_DATASETS[k] for k in ("x", "q", "v", "w")},
+    "semi_axes": RESULT_DATASETS["particles/semi_axes"]._replace(dtype="float32"),
+    "exponents": RESULT_DATASETS["particles/exponents"]._replace(dtype="float32"),
+}
+
+
+def dataset_doc(path: str, table: Mapping[str, DatasetDoc] = RESULT_DATASETS) -> DatasetDoc | None:
+    """The entry of ``table`` for a dataset path (leading ``/`` ignored; exact names first, then patterns), or
+    None for an undocumented dataset."""
+    from fnmatch import fnmatchcase
+
+    name = path.lstrip("/")
+    if name in table:
+        return table[name]
+    return next((d for k, d in table.items() if "*" in k and fnmatchcase(name, k)), None)
+
+
+def _document(ds, table: Mapping[str, DatasetDoc] = RESULT_DATASETS) -> None:
+    """Set the ``units`` and ``description`` attributes of h5py dataset ``ds`` from ``table`` (if listed)."""
+    doc = dataset_doc(ds.name, table)
+    if doc is not None:
+        ds.attrs["units"] = doc.units
+        ds.attrs["description"] = doc.description
+
+
+def schema_markdown() -> str:
+    """The dataset tables of ``docs/hdf5.md`` (one per file: path, shape, dtype, units, description), generated
+    from :data:`RESULT_DATASETS`, :data:`CHECKPOINT_DATASETS` and :data:`PREPARED_DATASETS`;
+    :func:`write_schema_docs` puts them in place."""
+    out: list[str] = []
+    for fname, table in (
+        ("result.h5", RESULT_DATASETS),
+        ("checkpoint.h5", CHECKPOINT_DATASETS),
+        ("prepared.h5", PREPARED_DATASETS),
+    ):
+        out += [f"### {fname}", "", "| dataset | shape | dtype | units | description |", "|---|---|---|---|---|"]
+        row = "| `/{}` | {} | {} | {} | {} |"
+        out += [row.format(k, d.shape, d.dtype, d.units, d.description.replace("|", "\\|")) for k, d in table.items()]
+        out.append("")
+    return "\n".join(out)
+
+
+_DOCS_BEGIN = "<!-- BEGIN generated by sqwarp.io.h5.write_schema_docs -->"
+_DOCS_END = "<!-- END generated -->"
+
+
+def write_schema_docs(path: str | os.PathLike) -> None:
+    """Replace the generated block of the markdown file ``path`` (between its BEGIN and END markers) by
+    :func:`schema_markdown` (``python -c "from sqwarp.io.h5 import write_schema_docs as w; w('docs/hdf5.md')"``)."""
+    p = Path(path)
+    text = p.read_text()
+    i0, i1 = text.index(_DOCS_BEGIN) + len(_DOCS_BEGIN), text.index(_DOCS_END)
+    p.write_text(text[:i0] + "\n\n" + schema_markdown() + "\n" + text[i1:])
+
 
 _INT_SERIES_SUFFIXES = ("_count", "_failures", "_fallbacks")
 _COMPRESSION = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
@@ -206,6 +359,7 @@ class ResultWriter:
                     self._create_frames(f.create_group("frames"))
                 f.require_group("series")
             self._ensure_series()
+            self._document_all()
             f.flush()
         except Exception:
             f.close()
@@ -253,6 +407,17 @@ class ResultWriter:
             d = g.create_dataset(k, shape=(length,), maxshape=(None,), chunks=(_SERIES_CHUNK,), dtype=dt)
             if length:
                 d[...] = -1 if dt.kind == "i" else np.nan
+
+    def _document_all(self) -> None:
+        """``units``/``description`` attributes (:data:`RESULT_DATASETS`) on every dataset of the file that
+        lacks them (new files, and files of older versions that are appended to)."""
+        import h5py
+
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset) and "units" not in obj.attrs:
+                _document(obj)
+
+        self._f.visititems(visit)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -370,7 +535,7 @@ class ResultWriter:
             if k in g:
                 del g[k]
             kw = _COMPRESSION if a.ndim > 0 and a.nbytes > 1024 else {}
-            g.create_dataset(k, data=a, **kw)
+            _document(g.create_dataset(k, data=a, **kw))
         for k, v in (attrs or {}).items():
             g.attrs[k] = _attr_value(v)
         self.flush()
@@ -394,8 +559,14 @@ class ResultWriter:
 
 
 # ---------------------------------------------------------------------- atomic array files
-def _write_arrays_atomic(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], attrs: Mapping[str, Any]):
-    """Write ``arrays`` ("/" in keys makes groups) and ``attrs`` to ``path`` via tmp + fsync + replace."""
+def _write_arrays_atomic(
+    path: str | os.PathLike,
+    arrays: Mapping[str, np.ndarray],
+    attrs: Mapping[str, Any],
+    docs: Mapping[str, DatasetDoc] | None = None,
+):
+    """Write ``arrays`` ("/" in keys makes groups) and ``attrs`` to ``path`` via tmp + fsync + replace; the
+    datasets listed in ``docs`` get their ``units`` and ``description`` attributes."""
     import h5py
 
     path = Path(path)
@@ -405,7 +576,9 @@ def _write_arrays_atomic(path: str | os.PathLike, arrays: Mapping[str, np.ndarra
         with h5py.File(tmp, "w") as f:
             for k, a in arrays.items():
                 # no compression / conversion: the round trip must be bit-exact and fast
-                f.create_dataset(k, data=np.asarray(a))
+                ds = f.create_dataset(k, data=np.asarray(a))
+                if docs is not None:
+                    _document(ds, docs)
             for k, v in attrs.items():
                 f.attrs[k] = v
         fd = os.open(tmp, os.O_RDONLY)
@@ -458,7 +631,7 @@ def write_checkpoint(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], 
         TypeError: a meta value is not JSON-serialisable.
     """
     text = json.dumps(dict(meta), default=_json_default)
-    _write_arrays_atomic(path, arrays, {"format": _CHECKPOINT_FORMAT, "meta": text})
+    _write_arrays_atomic(path, arrays, {"format": _CHECKPOINT_FORMAT, "meta": text}, CHECKPOINT_DATASETS)
 
 
 def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -534,7 +707,7 @@ def write_prepared(
             raise ValueError(f"prepared {k} must have shape (N, {_PREPARED_SHAPES[k]}), got {a.shape}")
         arrays[k] = a
     text = json.dumps(dict(meta or {}), default=_json_default)
-    _write_arrays_atomic(path, arrays, {"format": _PREPARED_FORMAT, "meta": text})
+    _write_arrays_atomic(path, arrays, {"format": _PREPARED_FORMAT, "meta": text}, PREPARED_DATASETS)
 
 
 def read_prepared(path: str | os.PathLike) -> PreparedColumn:
