@@ -489,6 +489,7 @@ class LocalExecutor:
         else:
             n = workers or max(1, os.cpu_count() or 1)
             self.slots = [({"CUDA_VISIBLE_DEVICES": ""}, "cpu", "CPU") for _ in range(n)]
+        self.stop_grace_s = 60.0  # on Ctrl-C, how long the running workers get to write their checkpoints
         self.description = f"{len(self.slots)} local workers ({', '.join(sorted({s[2] for s in self.slots}))})"
 
     def map(self, tasks: Sequence[Task], on_done: Callable[[dict[str, Any]], None]) -> None:
@@ -499,7 +500,7 @@ class LocalExecutor:
         def slot_loop(env: Mapping[str, str], dev: str) -> None:
             while True:
                 with lock:
-                    if not todo:
+                    if not todo or _STOPPING.is_set():
                         return
                     t = todo.pop(0)
                 outcome = execute_task(Task(**(t.to_dict() | {"device": t.device or dev})), env=env)
@@ -509,9 +510,17 @@ class LocalExecutor:
         threads = [threading.Thread(target=slot_loop, args=(env, dev), daemon=True) for env, dev, _ in self.slots]
         for th in threads:
             th.start()
-        for th in threads:
-            while th.is_alive():
-                th.join(0.5)  # wake up for KeyboardInterrupt
+        try:
+            for th in threads:
+                while th.is_alive():
+                    th.join(0.5)  # wake up for KeyboardInterrupt
+        except KeyboardInterrupt:
+            # the workers got the same SIGINT: each finishes its block and writes a checkpoint; wait for that
+            _STOPPING.set()
+            t_end = time.monotonic() + self.stop_grace_s
+            for th in threads:
+                th.join(max(0.0, t_end - time.monotonic()))
+            raise
 
 
 class DaskExecutor:

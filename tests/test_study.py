@@ -210,18 +210,20 @@ def _runs_state(out: Path) -> tuple[list[Path], list[Path]]:
     return done, partial
 
 
-def test_killed_study_restarts_without_losing_work(tmp_path):
-    """The local executor killed (SIGKILL, as a lost terminal or a scheduler would) while one run is finished and
-    another is part-way: its worker processes die with it (no run directory changes after the kill), and the
-    same command again skips the finished run (bytes and mtime unchanged), resumes the partial one from its
-    checkpoint (its summary says resumed) and ends with every run exactly once in the table."""
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
+def test_killed_study_restarts_without_losing_work(tmp_path, sig):
+    """The local executor killed (SIGKILL, as a scheduler would) or interrupted (SIGINT to its process group, as
+    Ctrl-C in a terminal) while one run is finished and another part-way: its worker processes end with it (no run
+    directory changes afterwards); on Ctrl-C the study exits 130 and records no failure. The same command again
+    skips the finished run (bytes unchanged), resumes the partial one from its checkpoint (its summary says
+    resumed) and ends with every run exactly once in the table (the reference: the study's three (case, seed))."""
     body = 'seeds = [1, 2, 3]\n[[group]]\nname = "mu{friction}"\n[group.vary]\n"material.friction" = [0.5]\n'
     p = _write_study(tmp_path, body)
     base = (tmp_path / "base.toml").read_text().replace("end_time = 0.15", "end_time = 0.4")
     (tmp_path / "base.toml").write_text(base.replace("min_time = 0.15", "min_time = 0.4"))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "sqwarp.cli", "study", str(p), "--out", str(out), "--device", "cpu"]
-    proc = subprocess.Popen([*cmd, "--workers", "2", "--quiet"], cwd=ROOT)
+    proc = subprocess.Popen([*cmd, "--workers", "2", "--quiet"], cwd=ROOT, start_new_session=True)
     t_end = time.time() + 240
     while time.time() < t_end:
         done, partial = _runs_state(out)
@@ -231,19 +233,23 @@ def test_killed_study_restarts_without_losing_work(tmp_path):
         time.sleep(0.1)
     else:
         pytest.fail("no finished and partial run at the same time")
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    os.killpg(proc.pid, sig)
+    rc = proc.wait(timeout=120)
+    assert rc == (130 if sig == signal.SIGINT else -signal.SIGKILL)
+    if sig == signal.SIGINT:
+        assert not list((out / "logs").glob("*.failed.json"))
     time.sleep(1.5)
     snap = {f: (f.stat().st_mtime_ns, f.stat().st_size) for f in (out / "runs").rglob("*") if f.is_file()}
     time.sleep(2.0)
     assert {f: (f.stat().st_mtime_ns, f.stat().st_size) for f in (out / "runs").rglob("*") if f.is_file()} == snap
+    done, partial = _runs_state(out)
     finished = {d: (d / "summary.json").read_bytes() for d in done}
-    resumed = partial[0]
+    assert partial, "no run was left part-way"
     r = subprocess.run([*cmd, "--workers", "2"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     for d, b in finished.items():
         assert (d / "summary.json").read_bytes() == b
-    assert json.loads((resumed / "summary.json").read_text())["run"]["resumed"] is True
+    assert all(json.loads((d / "summary.json").read_text())["run"]["resumed"] is True for d in partial)
     rows = json.loads((out / "study.json").read_text())["rows"]
     assert sorted((x["case"], x["seed"]) for x in rows) == [("mu0.5", 1), ("mu0.5", 2), ("mu0.5", 3)]
     assert all(x["status"] == "done" for x in rows)
