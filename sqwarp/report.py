@@ -418,6 +418,8 @@ class _Parts:
 
     def finding(self, number: int, claim: str, compared: str, values: Sequence[str], note: str = "") -> Finding:
         verdict = combine([c.verdict for c in self.items])
+        if self.items and self.missing:  # a verdict on the parts present only: say how many those are
+            verdict += f" (partial: {len(self.items)} of {len(self.items) + len(self.missing)} comparisons)"
         return Finding(number, claim, compared, "<br>".join(values), verdict, self.items, self.missing, note)
 
 
@@ -613,7 +615,10 @@ def findings_markdown(findings: Sequence[Finding]) -> str:
         if f.note:
             vals += f"<br>note: {f.note}"
         if f.missing:
-            vals += f"<br>missing: {', '.join(f.missing)}"
+            shown = ", ".join(f.missing[:4]) + (
+                f", ... ({len(f.missing)} in all; findings.json lists them)" if len(f.missing) > 4 else ""
+            )
+            vals += f"<br>missing (cases not run): {shown}"
         lines.append(f"| {f.number} | {f.claim} | {f.compared} | {vals} | **{f.verdict}** |")
     return "\n".join(lines) + "\n"
 
@@ -625,7 +630,8 @@ def write_findings(findings: Sequence[Finding], study_dir: str | Path) -> list[P
     rule = (
         "Verdict of a claim a > b (means over seeds, stds sa, sb): spread = sqrt(sa^2 + sb^2); holds if a - b > "
         "spread, does not hold if b - a > spread, else within the spread; with a single seed the sign decides, "
-        "marked (1 seed). A finding holds if every part holds, does not hold if any part does not hold.\n\n"
+        "marked (1 seed). A finding holds if every part holds, does not hold if any part does not hold; a verdict "
+        "on some of its comparisons only (cases not run) says how many (partial: k of n).\n\n"
     )
     md.write_text(
         "# Findings of Jin, Ye & Sun (2025) checked against this study\n\n" + rule + findings_markdown(findings)
@@ -728,9 +734,9 @@ def _fig_against_shape(study: Study, out: _Out, name: str, metrics: Sequence[tup
 def _fig_orientation(study: Study, out: _Out) -> None:
     """Normalised runout and height against theta (Fig. 10), with the random-orientation A3-B2 reference."""
     name = "fig10_orientation.png"
-    series = {h: orientation_series(study, h) for h in HEIGHTS}
+    series = {h: [c for c in orientation_series(study, h) if c.stat("normalized_runout").ok] for h in HEIGHTS}
     if not any(series.values()):
-        return out.skip(name, "no orientation-series cases (prescribed long-axis angle)")
+        return out.skip(name, "no finished orientation-series runs (prescribed long-axis angle)")
     fig, axes = _figure(1, 2, 10.0, 4.0)
     for col, (key, label) in enumerate(RUNOUT_HEIGHT):
         ax = axes[0, col]

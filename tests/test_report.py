@@ -268,6 +268,23 @@ def test_finding_within_spread(tmp_path: Path) -> None:
     assert R.evaluate_findings(study)[1].verdict == "within the spread"
 
 
+def test_partial_verdict_counts_its_comparisons(tmp_path: Path) -> None:
+    """Reference: a B-series study whose tall columns have not run yet (their rows pending, without metrics):
+    finding 2's verdict rests on the 6 short comparisons (B2 > B3 > B4 > B5 for runout and the reverse for
+    height) of its 12, and says so; the markdown shortens the list of the 6 missing ones."""
+    root = make_study(tmp_path, holds_model, _b_cases(), h5=False)
+    doc = json.loads((root / "study.json").read_text())
+    for r in doc["rows"]:
+        if r["case"].startswith("tall"):
+            for k in ("normalized_runout", "normalized_height", "runout_distance", "deposit_height"):
+                r.pop(k, None)
+            r["status"] = "pending"
+    (root / "study.json").write_text(json.dumps(doc))
+    f = R.evaluate_findings(R.read_study_dir(root))[1]
+    assert f.verdict == "holds (partial: 6 of 12 comparisons)"
+    assert len(f.missing) == 6 and "6 in all" in R.findings_markdown([f])
+
+
 def test_single_seed_marked(tmp_path: Path) -> None:
     """Reference: with one seed per case there is no spread (std undefined, ddof = 1): the sign of each difference
     decides, here all as built by holds_model, and the verdicts carry "(1 seed)"."""
