@@ -715,7 +715,7 @@ def gather_pair_data(pairs: Any, old: wp.array, new: wp.array) -> None:
     pairs new in that build and for unused slots. Launch-only.
 
     Args:
-        pairs: The ``sqwarp.contacts.PairList``, right after a build.
+        pairs: The ``sqwarp.pairlist.PairList``, right after a build.
         old: Data indexed by the previous list (vec3, vec2, float32, int32 or int8), any length.
         new: Output, same dtype, shape (capacity,); must not alias ``old`` (double-buffer, or gather into
             a scratch array and ``wp.copy`` back).

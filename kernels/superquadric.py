@@ -434,9 +434,7 @@ def _support_points_kernel():
     return _SUPPORT_KERNEL["k"]
 
 
-def support_points(
-    dirs: Any, abc: tuple[float, float, float], mn: tuple[float, float], device: str | None = None
-) -> Any:
+def support_points(dirs: Any, abc: tuple[float, float, float], mn: tuple[float, float], device: str) -> Any:
     """Support points of one superquadric for many body-frame directions, evaluated by the device ``support``
     function of the general exponent class (float32).
 
@@ -444,8 +442,8 @@ def support_points(
         dirs: Unit directions in the body frame, array-like of shape (K, 3) (normalised by the caller).
         abc: Semi-axes (a, b, c) [m].
         mn: Exponents (m, n).
-        device: Warp device to run on (default: ``sqwarp.geometry.host_query_device()``, the CPU where Warp can
-            compile for it: this is a host-side query).
+        device: Warp device to run on (:meth:`sqwarp.shapes.Superquadric.support` passes
+            ``sqwarp.geometry.host_query_device()``, the CPU where Warp can compile for it: a host-side query).
 
     Returns:
         ``numpy.ndarray`` of shape (K, 3), float64 (values carry float32 precision): the surface points [m]
@@ -453,10 +451,6 @@ def support_points(
     """
     import numpy as np
 
-    if device is None:
-        from sqwarp.geometry import host_query_device
-
-        device = host_query_device()
     d = np.ascontiguousarray(np.asarray(dirs, dtype=np.float32).reshape(-1, 3))
     k = len(d)
     if k == 0:

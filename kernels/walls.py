@@ -184,7 +184,7 @@ def make_wall_kernel(exponents: tuple[float, float] | None):
                     any_touch = 1
             if touching == 0 and used > 0:
                 # a contact that just ended frees its slot, cleared (free slots are clear: the slot table is
-                # saved and restored with the histories, Solver._persistent_arrays)
+                # saved and restored with the histories, Contacts.state_dict)
                 for s_ in range(slots):
                     hs = base + s_
                     if int(slot_wall[hs]) == k + 1:

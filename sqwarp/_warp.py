@@ -17,6 +17,8 @@
   So, only where that line is noise (see :func:`init_warp`), file descriptor 2 is pointed at ``/dev/null`` for
   the duration of ``wp.init()`` and restored right after. That is process-wide (every thread's stderr), so it
   is done by the command line only, never by library code such as :func:`sqwarp.runner.run`.
+- :func:`host_query_device` picks the device of host-side geometry queries (here, as it imports nothing of
+  sqwarp, so that ``sqwarp.shapes`` and ``sqwarp.geometry`` share it without importing each other).
 """
 
 from __future__ import annotations
@@ -111,3 +113,14 @@ def init_warp(device: str | None = None) -> None:
 
 
 __all__ = ["VERBOSE_ENV", "init_warp", "nvidia_driver_present", "quiet_warp", "warp_verbose"]
+
+
+def host_query_device() -> str:
+    """The Warp device for host-side geometry queries (support points, overlap checks of explicit particles):
+    ``"cpu"`` when Warp can compile CPU kernels, else ``"cuda:0"`` if present, else ``"cpu"`` (which then fails
+    with Warp's own error). Also available as ``sqwarp.geometry.host_query_device``."""
+    import warp as wp
+
+    if wp.is_cpu_available() or not wp.is_cuda_available():
+        return "cpu"
+    return "cuda:0"

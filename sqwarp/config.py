@@ -18,6 +18,8 @@ from typing import Any
 
 import tomllib
 
+from sqwarp.physics import hertz_duration, rayleigh_time
+
 
 class ConfigError(ValueError):
     """A configuration key is missing, unknown, of the wrong type or out of range. ``key`` is its dotted path."""
@@ -467,14 +469,6 @@ def particle_shapes(cfg: Config) -> list:
     return [Superquadric(*p.semi_axes, *p.exponents) for p in cfg.particles]
 
 
-def rayleigh_time(shape, material: Mapping[str, Any]) -> float:
-    """Rayleigh time step of one shape (smallest semi-axis as R) [s] (verification-data 1.1)."""
-    G = material["youngs_modulus"] / (2.0 * (1.0 + material["poisson_ratio"]))
-    nu = material["poisson_ratio"]
-    R = min(shape.a, shape.b, shape.c)
-    return math.pi * R * math.sqrt(material["density"] / G) / (0.1631 * nu + 0.8766)
-
-
 DT_FRACTION = 0.3
 """Largest allowed dt as a fraction of the Rayleigh time (EDEM's range is 0.1-0.4; 0.3 keeps >= ~30 steps per
 Hertz contact at the study's impact speeds)."""
@@ -482,15 +476,6 @@ Hertz contact at the study's impact speeds)."""
 
 HERTZ_STEPS = 20
 """Fewest time steps allowed per Hertz contact of the stiffest clamped radius at 1 m/s."""
-
-
-def hertz_duration(shape, material: Mapping[str, Any], v: float = 1.0) -> float:
-    """Elastic Hertz contact duration [s] of two equal particles at approach speed v [m/s] with the stiffest
-    contact radius the clamp allows, R* = r_max r_v / 2 (t_c = 2.868 (m*^2 / (R* E*^2 v))^(1/5))."""
-    E_star = material["youngs_modulus"] / (2.0 * (1.0 - material["poisson_ratio"] ** 2))
-    m_star = 0.5 * material["density"] * shape.volume
-    r_star = 0.5 * material["curvature_radius_max"] * shape.equivalent_radius
-    return 2.868 * (m_star**2 / (r_star * E_star**2 * v)) ** 0.2
 
 
 def _check_time_step(cfg: Config) -> None:
@@ -536,7 +521,7 @@ def _check_particles_geometry(cfg: Config) -> None:
     x = np.array([p.position for p in ps], np.float64)
     q = np.array([p.quaternion for p in ps], np.float64)
     shapes = [Superquadric(*p.semi_axes, *p.exponents) for p in ps]
-    from sqwarp.metrics import rotation_matrices
+    from sqwarp.quat import rotation_matrices
 
     R = rotation_matrices(q)
     for k, (s, Rk) in enumerate(zip(shapes, R)):

@@ -123,7 +123,7 @@ class ContactData:
         (capturable).
 
         Args:
-            pairs: the :class:`sqwarp.contacts.PairList`, right after its ``build``.
+            pairs: the :class:`sqwarp.pairlist.PairList`, right after its ``build``.
             outputs: also the outputs (for a rebuild between steps, which no evaluation follows).
         """
         from sqwarp.kernels.broadphase import gather_pair_data

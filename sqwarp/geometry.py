@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """Host-side geometry queries that run the device code (no second implementation): on the CPU, or, where Warp
 has no CPU compiler (a GPU-only installation such as the staged one of ``../shared/gpu``), on the first CUDA
-device (:func:`host_query_device`)."""
+device (:func:`host_query_device`, defined in :mod:`sqwarp._warp`)."""
 
 from __future__ import annotations
 
@@ -9,16 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-
-def host_query_device() -> str:
-    """The Warp device for host-side geometry queries (support points, overlap checks of explicit particles):
-    ``"cpu"`` when Warp can compile CPU kernels, else ``"cuda:0"`` if present, else ``"cpu"`` (which then fails
-    with Warp's own error)."""
-    import warp as wp
-
-    if wp.is_cpu_available() or not wp.is_cuda_available():
-        return "cpu"
-    return "cuda:0"
+from sqwarp._warp import host_query_device
 
 
 def pair_overlaps(
@@ -60,3 +51,6 @@ def pair_overlaps(
     launch_narrowphase(make_narrowphase_kernel(model.exponent_class), model, st, pairs, c)
     ov = c.overlap.numpy().astype(np.float64)
     return np.where(c.status.numpy() == 1, ov, np.minimum(ov, 0.0))
+
+
+__all__ = ["host_query_device", "pair_overlaps"]

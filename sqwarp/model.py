@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
+from sqwarp.physics import rayleigh_time
 from sqwarp.shapes import Superquadric
 
 CURVATURE_RADIUS_UPDATES = ("step", "onset")
@@ -255,8 +256,6 @@ class Model:
     def rayleigh_time_step(self) -> float:
         """Rayleigh time dt_R = pi R sqrt(rho/G) / (0.1631 nu + 0.8766) with R the smallest semi-axis of all
         particles [s] (LIGGGHTS' superquadric convention, verification-data.md section 1.1)."""
-        from sqwarp.config import rayleigh_time
-
         mat = self.material
         props = {"youngs_modulus": mat.youngs_modulus, "poisson_ratio": mat.poisson_ratio, "density": mat.density}
         return min(rayleigh_time(s, props) for s in set(self.shapes))

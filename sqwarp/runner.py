@@ -390,7 +390,7 @@ def _sample(solver, state, model, semi_min: np.ndarray, diag0: tuple[int, int]) 
     m = model.mass.numpy().astype(np.float64)
     inertia = model.inertia.numpy().astype(np.float64)
     # rotational KE of the deposit: 1/2 w . (R I R^T w) evaluated per particle in the body frame
-    from sqwarp.metrics import rotation_matrices
+    from sqwarp.quat import rotation_matrices
 
     R = rotation_matrices(state.q.numpy().astype(np.float64))
     wb = np.einsum("nji,nj->ni", R, wv)
@@ -416,47 +416,21 @@ def _sample(solver, state, model, semi_min: np.ndarray, diag0: tuple[int, int]) 
     return sample, pairs, {"fn": fn}
 
 
-def _particle_loads(solver, state) -> tuple[np.ndarray, np.ndarray]:
-    """Net contact + wall force [N] and torque about the centre [N m] on each particle in the current state,
-    float32 (N, 3), world frame, gravity excluded (for the VTK frames).
-
-    The solver's accumulators ``state.f``/``state.t`` are cleared by the integrator at the end of every step, so
-    after a step they hold nothing: the loads are evaluated here as the next step would (the contact stage and
-    the wall kernel with a zero time increment: tangential springs as stored, damping from the current
-    velocities), and every array of the state, the contacts and the walls that the evaluation writes is restored
-    afterwards, so the run continues bitwise as without it (``tests/test_vtk_shapes.py``)."""
-    import warp as wp
-
-    from sqwarp.kernels.walls import launch_wall_forces
-
-    arrays = {a.ptr: a for a in solver._persistent_arrays(state) if a.size}
-    for obj in (state, solver.contacts, solver.walls):
-        arrays.update({a.ptr: a for a in vars(obj).values() if isinstance(a, wp.array) and a.size})
-    saved = [(a, wp.clone(a)) for a in arrays.values()]
-    state.f.zero_()
-    state.t.zero_()
-    solver._pair_contacts(state, 0.0)
-    launch_wall_forces(solver._wall_kernel, solver.model, state, solver.walls, solver.law_pw, 0.0)
-    f, t = state.f.numpy().copy(), state.t.numpy().copy()  # copies: on the CPU numpy() is a view of the array
-    for a, s in saved:
-        wp.copy(a, s)
-    return f, t
-
-
 def _current_walls(solver) -> list:
-    """The model's walls with their current positions and on/off state (the device's, which moving walls and
-    the gate removal change), for :func:`sqwarp.io.vtk.wall_surfaces`."""
+    """The model's walls with their current positions and on/off state (the control's device arrays, which moving
+    walls and the gate removal change), for :func:`sqwarp.io.vtk.wall_surfaces`."""
     from dataclasses import replace
 
     walls = solver.model.walls
     if not walls:
         return []
-    pts, act = solver.walls.point.numpy(), solver.walls.active.numpy()
+    pts, act = solver.control.point.numpy(), solver.control.active.numpy()
     return [replace(w, point=tuple(map(float, p)), active=bool(a)) for w, p, a in zip(walls, pts, act)]
 
 
 def _final_metrics(cfg: Config, model, state, pairs: np.ndarray, E_p0: float, prep_report: dict) -> dict:
     from sqwarp import metrics as M
+    from sqwarp.quat import rotation_matrices
 
     x = state.x.numpy().astype(np.float64)
     n = model.particle_count
@@ -475,7 +449,7 @@ def _final_metrics(cfg: Config, model, state, pairs: np.ndarray, E_p0: float, pr
         r = np.linalg.norm(rel, axis=1)
         u = np.zeros_like(x)
         u[:, :2] = rel / np.maximum(r, 1e-300)[:, None]
-        ub = np.einsum("nji,nj->ni", M.rotation_matrices(q), u)
+        ub = np.einsum("nji,nj->ni", rotation_matrices(q), u)
         reach = r + M.support_function(ub, semi, expo)
         R0 = 0.5 * cfg.sections["tube"]["diameter"]
         Rf = float(reach[dep].max()) if dep.any() else float("nan")
@@ -552,35 +526,56 @@ class _SeriesLog:
             self.values[k].append(sample[k])
 
 
+def run_state_arrays(state, solver) -> dict[str, np.ndarray]:
+    """The arrays of a checkpoint that a resume restores, by name: ``state/<name>`` (:meth:`State.state_dict`),
+    ``control/<name>`` (:meth:`Control.state_dict`) and ``contacts/<name>`` (:meth:`Contacts.state_dict`)."""
+    out = {f"state/{k}": a for k, a in state.state_dict().items()}
+    out.update({f"control/{k}": a for k, a in solver.control.state_dict().items()})
+    out.update({f"contacts/{k}": a for k, a in solver.contact_set.state_dict().items()})
+    return out
+
+
+def load_run_state(arrays: Mapping[str, np.ndarray], state, solver) -> None:
+    """Restore :func:`run_state_arrays`' arrays into ``state`` and the solver's control and contacts.
+
+    Raises:
+        ValueError: a name is missing or an array does not match (a checkpoint of another layout).
+    """
+
+    def group(prefix: str) -> dict[str, np.ndarray]:
+        return {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
+
+    state.load_state_dict(group("state/"))
+    solver.control.load_state_dict(group("control/"))
+    solver.contact_set.load_state_dict(group("contacts/"))
+
+
 def _restore_checkpoint(cfg: Config, device: str, ck_path: Path):
     """The collapse system as of the checkpoint: ``(model, state, solver, step, meta, pairs)``, ``pairs`` the
     touching particle pairs of the checkpoint's sample (None for checkpoints of older versions)."""
     from sqwarp.io.h5 import read_checkpoint
 
     arrays, meta = read_checkpoint(ck_path)
+    if "capacity" not in meta or not {"x", "q", "v", "w"} <= set(arrays):
+        raise RunDirError(_OTHER_VERSION.format(ck_path))
     model, state, solver = _build_collapse(
         cfg, device, arrays["x"], arrays["q"], arrays["v"], arrays["w"], capacity=int(meta["capacity"])
     )
-    if "wall_slots" in meta and int(meta["wall_slots"]) != solver.walls.slots:
-        solver.walls.set_slots(int(meta["wall_slots"]))  # as many wall-contact slots as the run had grown to
-    persistent = solver._persistent_arrays(state)
-    names = meta["persistent_names"]
-    saved = [arrays.get(name) for name in names]
-    if len(names) != len(persistent) or any(
-        s is None or s.shape != a.numpy().shape or s.dtype != a.numpy().dtype for a, s in zip(persistent, saved)
-    ):
-        raise RunDirError(
-            f"--resume: {ck_path} was written by another version of sqwarp (its solver arrays do not match this "
-            "one's); rerun without --resume, or with --overwrite"
-        )
-    for a, s in zip(persistent, saved):
-        a.assign(s)
-    solver._built = True
+    try:
+        load_run_state(arrays, state, solver)
+    except ValueError:
+        raise RunDirError(_OTHER_VERSION.format(ck_path)) from None
     solver.diagnostics.narrow_failures = int(meta["narrow_failures"])
     solver.diagnostics.narrow_fallbacks = int(meta["narrow_fallbacks"])
     state.time = float(meta["time"])
     pairs = arrays.get("sample_pairs")
     return model, state, solver, int(meta["step"]), meta, pairs
+
+
+_OTHER_VERSION = (
+    "--resume: {} was written by another version of sqwarp (its solver arrays do not match this one's); rerun "
+    "without --resume, or with --overwrite"
+)
 
 
 def _initial_particles(cfg: Config, device: str, outp: Path, bar, dt: float):
@@ -682,6 +677,299 @@ def _write_summary(outp: Path, summary: dict) -> None:
     os.replace(tmp, outp / "summary.json")
 
 
+@dataclass
+class _Prepared:
+    """The system a run's loop starts from: fresh (deposited or explicit particles, gate removed) or as of the
+    checkpoint."""
+
+    model: Any
+    state: Any
+    solver: Any
+    step: int
+    E_p0: float
+    """Potential energy at the start of the collapse [J]."""
+    prep_report: dict
+    wall_before: float
+    """Wall time of the earlier sessions of a resumed run, to its checkpoint [s]."""
+    stopped: str | None
+    """The stop reason of a final checkpoint (nothing left to simulate), else None."""
+    pairs: np.ndarray | None
+    """The touching pairs of the checkpoint's sample (resume), else None."""
+    resumed: bool
+
+
+def _prepare(cfg: Config, device: str, outp: Path, bar, resume: bool) -> _Prepared:
+    """Preparation: the state of the checkpoint (``resume``), or the initial particles with the gate removed."""
+    ck_path = outp / "checkpoint.h5"
+    if resume and ck_path.exists():
+        model, state, solver, step, meta, pairs = _restore_checkpoint(cfg, device, ck_path)
+        wall_before = float(meta.get("wall_time_s", 0.0))
+        E_p0, report, stopped = float(meta["E_p0"]), meta["prep_report"], meta.get("stop_reason")
+        p = _Prepared(model, state, solver, step, E_p0, report, wall_before, stopped, pairs, True)
+    else:
+        try:
+            x, q, v, w, prep_report = _initial_particles(cfg, device, outp, bar, cfg.sections["time"]["dt"])
+        except KeyboardInterrupt:
+            bar.done()
+            raise RunInterrupted(outp, "deposition") from None
+        model, state, solver = _build_collapse(cfg, device, x, q, v, w)
+        state.time = 0.0
+        _remove_gate(cfg, solver)
+        if _gate_message(cfg):
+            bar.phase(_gate_message(cfg))
+        from sqwarp.kernels.integrate import energies
+
+        E_p0 = energies(model, state, solver.deterministic)["potential"]
+        p = _Prepared(model, state, solver, 0, E_p0, prep_report, 0.0, None, None, False)
+    p.solver.check_interval = _schedule(cfg)["block"]
+    return p
+
+
+class _Recorder:
+    """The run's outputs: result.h5 (frames, series, metrics), the VTK frames and checkpoint.h5.
+
+    ``sample`` appends a series sample and keeps its touching pairs (and their normal forces) for the frames and
+    checkpoints that follow; ``frame`` and ``checkpoint`` write the current state."""
+
+    def __init__(self, cfg: Config, outp: Path, device: str, p: _Prepared, t_wall0: float, abort_after) -> None:
+        import warp as wp
+
+        import sqwarp
+        from sqwarp.io.h5 import ResultWriter
+        from sqwarp.io.vtk import VtkSeries
+
+        self.cfg, self.outp, self.p, self.t_wall0, self.abort_after = cfg, outp, p, t_wall0, abort_after
+        self.sched = _schedule(cfg)
+        self.semi = p.model.semi_axes.numpy()
+        self.semi_min = self.semi.min(axis=1).astype(np.float64)
+        attrs = {
+            "sqwarp_version": sqwarp.__version__,
+            "warp_version": wp.__version__,
+            "device": wp.get_device(device).name,
+            "config": cfg.to_toml(),
+        }
+        particles = {"semi_axes": self.semi, "exponents": p.model.exponents.numpy()}
+        particles.update({"mass": p.model.mass.numpy(), "inertia": p.model.inertia.numpy()})
+        mode = "a" if p.resumed else "w"
+        self.writer = ResultWriter(
+            outp / "result.h5", particles=particles, attrs=attrs, series_names=SERIES_NAMES, mode=mode
+        )
+        box = ((0.0, 0.0, 0.0), tuple(cfg.sections["domain"]["size"]))
+        self.vtk = VtkSeries(outp / "vtk", resume=p.resumed, box=box) if cfg.sections["output"]["vtk"] else None
+        if p.resumed:
+            self.writer.truncate_after(p.state.time)
+            if self.vtk is not None:
+                self.vtk.truncate_after(p.state.time)
+        self.series = _SeriesLog(self.writer, resumed=p.resumed)
+        d = p.solver.diagnostics
+        self.diag0 = (d.narrow_failures, d.narrow_fallbacks)
+        self.pairs = p.pairs
+        self.extra: dict | None = None  # the last sample's contact data ({"fn": normal forces}), for VTK
+        self.checkpoints = 0
+
+    def sample(self, append: bool = True) -> dict:
+        """A /series sample of the current state (appended with ``append``); its touching pairs are kept."""
+        p = self.p
+        s, self.pairs, self.extra = _sample(p.solver, p.state, p.model, self.semi_min, self.diag0)
+        if append:
+            d = p.solver.diagnostics
+            self.diag0 = (d.narrow_failures, d.narrow_fallbacks)
+            self.series.append(s)
+        return s
+
+    def contacts(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The last sample's touching pairs and normal forces [N] (None before any sample of this session)."""
+        return (self.pairs, self.extra["fn"]) if self.extra is not None else None
+
+    def frame(self) -> None:
+        """result.h5 frame, orientation histogram, velocity field (at render times and the first frame), VTK
+        frame (with the walls, the particle loads and, with ``output.vtk_contacts``, the contact network)."""
+        from sqwarp import metrics as M
+
+        state, writer = self.p.state, self.writer
+        xs, qs, vs, ws = (a.numpy() for a in (state.x, state.q, state.v, state.w))
+        k = writer.frame_count
+        writer.append_frame(state.time, xs, qs, vs, ws)
+        # long-axis angle histogram of this frame (xz plane, 10-degree bins over [0, 180))
+        counts, edges = M.orientation_histogram(M.long_axis_angles(qs.astype(np.float64), self.semi.astype(np.float64)))
+        writer.write_group_arrays(
+            "orientation", {f"frame_{k:06d}": counts, "edges_deg": edges}, {f"time_{k:06d}": state.time}
+        )
+        if self.p.step in self.sched["render"] or k == 0:
+            self._velocity_field(xs, vs)
+        if self.vtk is not None:
+            self._vtk_frame(xs, qs, vs, ws)
+
+    def _velocity_field(self, xs: np.ndarray, vs: np.ndarray) -> None:
+        """Side-view velocity field (mean speed per x-z cell, about two particle sizes per cell)."""
+        from sqwarp import metrics as M
+
+        Lx, _, Lz = self.cfg.sections["domain"]["size"]
+        cell = 2.0 * float(self.semi_min.min()) * 2.0
+        nx, nz = max(4, int(Lx / cell)), max(4, int(Lz / cell))
+        spd, xe, ze = M.velocity_field(
+            xs.astype(np.float64), vs.astype(np.float64), bins=(nx, nz), extent=(0.0, Lx, 0.0, Lz)
+        )
+        t = self.p.state.time
+        self.writer.write_group_arrays("velocity_field", {f"t_{t:.4f}": spd, "x_edges": xe, "z_edges": ze})
+
+    def _vtk_frame(self, xs, qs, vs, ws) -> None:
+        out_cfg = self.cfg.sections["output"]
+        p = self.p
+        force, torque = p.solver.particle_loads(p.state)
+        self.vtk.write(
+            p.state.time,
+            xs,
+            qs,
+            self.semi,
+            p.model.exponents.numpy(),
+            vs,
+            ws,
+            meshes=out_cfg["vtk_meshes"],
+            force=force,
+            torque=torque,
+            walls=_current_walls(p.solver),
+            contacts=self.contacts() if out_cfg["vtk_contacts"] else None,
+        )
+
+    def checkpoint(self, stopped: str | None = None) -> None:
+        """checkpoint.h5 of the current state, with the last sample's touching pairs (the deposit of the final
+        metrics); ``stopped``: the stop reason, in the final checkpoint (a resume from it only writes the metrics
+        and the summary)."""
+        from sqwarp.io.h5 import write_checkpoint
+
+        p = self.p
+        state, solver = p.state, p.solver
+        arrays = run_state_arrays(state, solver)
+        arrays.update({"x": state.x.numpy(), "q": state.q.numpy(), "v": state.v.numpy(), "w": state.w.numpy()})
+        arrays["sample_pairs"] = self.pairs
+        meta = {
+            "time": state.time,
+            "step": p.step,
+            "capacity": solver.pairs.capacity,
+            "wall_slots": solver.walls.slots,
+            "narrow_failures": solver.diagnostics.narrow_failures,
+            "narrow_fallbacks": solver.diagnostics.narrow_fallbacks,
+            "E_p0": p.E_p0,
+            "prep_report": p.prep_report,
+            "config": self.cfg.to_toml(),  # the run's own resolved config: a resume must give the same
+            "wall_time_s": p.wall_before + (time.perf_counter() - self.t_wall0),  # over all sessions, to here
+            "stop_reason": stopped,
+        }
+        write_checkpoint(self.outp / "checkpoint.h5", arrays, meta)
+        self.checkpoints += 1
+        if self.abort_after is not None and self.checkpoints >= self.abort_after:
+            self.writer.close()
+            raise RunAborted(f"aborted after {self.checkpoints} checkpoints at t = {state.time:.6g} s")
+
+
+def _announce(cfg: Config, p: _Prepared, bar, t_end: float) -> None:
+    """The progress line's phase of the loop (nothing when the checkpoint was the final one)."""
+    if p.stopped is not None:
+        return
+    rest = cfg.sections["rest"]
+    if cfg.particles:
+        what = f"[run] {p.model.particle_count} particles to t = {t_end:g} s"
+    else:
+        what = (
+            f"[collapse] {p.model.particle_count} particles, to rest (deposit kinetic energy < "
+            f"{rest['ke_ratio']:g} E_p0 after t = {rest['min_time']:g} s) or t = {t_end:g} s"
+        )
+    bar.phase(what + (f"; resumed from the checkpoint at t = {p.state.time:.4f} s" if p.resumed else ""))
+
+
+def _loop(cfg: Config, p: _Prepared, rec: _Recorder, bar) -> float:
+    """The collapse (or run): blocks of one series interval, each sampled, with frames and checkpoints on their
+    schedule, to rest or the end time; sets ``p.stopped``. Returns the solver's share of the wall time [s]."""
+    from sqwarp.progress import estimate_stop_time
+
+    sched, dt, rest = rec.sched, cfg.sections["time"]["dt"], cfg.sections["rest"]
+    t_end = sched["end"] * dt
+    ke_rest = rest["ke_ratio"] * max(p.E_p0, 1e-300)  # the rest criterion's threshold [J]
+    state, t_solver = p.state, 0.0
+    with _DeferredInterrupt() as sigint:
+        while p.stopped is None and p.step < sched["end"]:
+            n = min(sched["series"], sched["end"] - p.step)
+            t0 = time.perf_counter()
+            p.solver.simulate(state, n)  # returns after its last host check, i.e. synchronised
+            t_solver += time.perf_counter() - t0
+            p.step += n
+            state.time = p.step * dt  # exact multiple of dt (the solver accumulates in floating point)
+            s = rec.sample()
+            if p.step % sched["frame"] == 0 or p.step in sched["render"]:
+                rec.frame()
+            t_stop = None  # expected stop: rest, extrapolated from the deposit's kinetic energy (progress.py)
+            if not cfg.particles:
+                ke = rec.series.values["deposit_kinetic_energy"]
+                t_stop = estimate_stop_time(state.time, t_end, rec.series.values["time"], ke, ke_rest, rest["min_time"])
+            label = "collapse" if not cfg.particles else "run"
+            bar.update(label, state.time, t_end, p.step, f"Z = {s['coordination_number']:.2f}", t_stop=t_stop)
+            if not cfg.particles and state.time >= rest["min_time"] and s["deposit_kinetic_energy"] < ke_rest:
+                p.stopped = "rest"
+                break  # before the periodic checkpoint: a checkpoint at rest is the final one, marked so
+            if p.step % sched["checkpoint"] == 0:
+                rec.checkpoint()
+            if sigint.requested:  # Ctrl-C: the state at the end of this block, checkpointed, resumes exactly
+                if p.step % sched["checkpoint"] != 0:
+                    rec.checkpoint()
+                rec.writer.close()
+                bar.done()
+                raise RunInterrupted(rec.outp, "collapse", state.time)
+    p.stopped = p.stopped or "end_time"
+    return t_solver
+
+
+def _summary(cfg: Config, device: str, p: _Prepared, metrics: dict, timing: dict) -> dict:
+    """summary.json's content; ``timing``: ``wall_session``, ``t_loop``, ``t_solver`` [s] and ``step0``."""
+    import warp as wp
+
+    import sqwarp
+
+    d, t_loop, t_solver = p.solver.diagnostics, timing["t_loop"], timing["t_solver"]
+    steps = p.step - timing["step0"]
+    return {
+        "metrics": metrics,
+        "stop_reason": p.stopped,
+        "run": {
+            "sqwarp_version": sqwarp.__version__,
+            "warp_version": wp.__version__,
+            "device": wp.get_device(device).name,
+            # over all sessions of a resumed run (each to the checkpoint the next resumed from), and this one's
+            "wall_time_s": p.wall_before + timing["wall_session"],
+            "session_wall_time_s": timing["wall_session"],
+            "collapse_wall_time_s": t_loop,
+            # steps/s of the collapse (or run) phase: with output and checks, and of the solver alone
+            "collapse_steps_per_s": steps / t_loop if t_loop > 0 else None,
+            "solver_steps_per_s": steps / t_solver if t_solver > 0 else None,
+            "steps": p.step,
+            "simulated_time_s": p.state.time,
+            "particle_count": p.model.particle_count,
+            "narrow_failures": d.narrow_failures,
+            "narrow_fallbacks": d.narrow_fallbacks,
+            "pair_list_rollbacks": d.rollbacks,
+            "resumed": bool(p.resumed),
+        },
+        "preparation": p.prep_report,
+        "config": cfg.to_dict(),
+    }
+
+
+def _finish(cfg: Config, p: _Prepared, rec: _Recorder) -> dict:
+    """The final frame (once) and checkpoint, and the metrics (written to result.h5, which is closed)."""
+    if rec.pairs is None:  # resumed at the end from an older checkpoint without its sample's pairs: evaluate them
+        p.solver.evaluate_contacts(p.state)
+        rec.sample(append=False)
+    frame_times = rec.writer.file["frames/time"]
+    if not frame_times.shape[0] or frame_times[-1] < p.state.time:  # the final state's frame, once
+        rec.frame()
+    rec.checkpoint(p.stopped)
+    metrics = _final_metrics(cfg, p.model, p.state, rec.pairs, p.E_p0, p.prep_report)
+    metrics.update(energy_metrics(rec.series.values, p.E_p0, p.state.time))
+    rec.writer.write_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
+    rec.writer.close()
+    return metrics
+
+
 def run(
     config: str | Path | dict | Config,
     out: str | Path | None = None,
@@ -722,10 +1010,7 @@ def run(
 
     import warp as wp
 
-    import sqwarp
     from sqwarp._warp import quiet_warp
-    from sqwarp.io.h5 import ResultWriter, write_checkpoint
-    from sqwarp.io.vtk import VtkSeries
     from sqwarp.progress import Progress
 
     device = device or default_device()
@@ -738,239 +1023,20 @@ def run(
     outp = prepare_out_dir(outp_req, resume=resume, overwrite=overwrite)
     t_wall0 = time.perf_counter()
     bar = Progress(enabled=progress)
-    sched = _schedule(cfg)
-    dt = cfg.sections["time"]["dt"]
-    ck_path = outp / "checkpoint.h5"
-    resuming = resume and ck_path.exists()
-
-    # ---- preparation (deposition) or explicit particles, or the state of the checkpoint
-    if resuming:
-        model, state, solver, step, meta, pairs = _restore_checkpoint(cfg, device, ck_path)
-        prep_report = meta["prep_report"]
-        E_p0 = float(meta["E_p0"])
-        wall_before = float(meta.get("wall_time_s", 0.0))  # wall time of the earlier sessions, to the checkpoint
-        stopped = meta.get("stop_reason")  # set in the final checkpoint: nothing left to simulate
-    else:
-        try:
-            x, q, v, w, prep_report = _initial_particles(cfg, device, outp, bar, dt)
-        except KeyboardInterrupt:
-            bar.done()
-            raise RunInterrupted(outp, "deposition") from None
-        model, state, solver = _build_collapse(cfg, device, x, q, v, w)
-        step = 0
-        state.time = 0.0
-        _remove_gate(cfg, solver)
-        if _gate_message(cfg):
-            bar.phase(_gate_message(cfg))
-        from sqwarp.kernels.integrate import energies
-
-        E_p0 = energies(model, state, solver.deterministic)["potential"]
-        wall_before = 0.0
-        stopped = None
-    solver.check_interval = sched["block"]
-    semi = model.semi_axes.numpy()
-    semi_min = semi.min(axis=1).astype(np.float64)
-
-    attrs = {
-        "sqwarp_version": sqwarp.__version__,
-        "warp_version": wp.__version__,
-        "device": wp.get_device(device).name,
-        "config": cfg.to_toml(),
-    }
-    writer = ResultWriter(
-        outp / "result.h5",
-        particles={
-            "semi_axes": semi,
-            "exponents": model.exponents.numpy(),
-            "mass": model.mass.numpy(),
-            "inertia": model.inertia.numpy(),
-        },
-        attrs=attrs,
-        series_names=SERIES_NAMES,
-        mode="a" if resuming else "w",
-    )
-    box = ((0.0, 0.0, 0.0), tuple(cfg.sections["domain"]["size"]))
-    vtk = VtkSeries(outp / "vtk", resume=resuming, box=box) if cfg.sections["output"]["vtk"] else None
-    if resuming:
-        writer.truncate_after(state.time)
-        if vtk is not None:
-            vtk.truncate_after(state.time)
-    series = _SeriesLog(writer, resumed=resuming)
-
-    from sqwarp import metrics as M
-
-    Lx, _, Lz = cfg.sections["domain"]["size"]
-    cell = 2.0 * float(semi_min.min()) * 2.0  # about two particle sizes per velocity-field cell
-
-    def write_frame(contacts: tuple[np.ndarray, np.ndarray] | None = None):
-        """result.h5 frame, orientation histogram, velocity field, VTK frame (with the walls, the particle loads and,
-        with ``output.vtk_contacts``, ``contacts``: the sample's touching pairs and normal forces [N])."""
-        xs, qs, vs, ws = (a.numpy() for a in (state.x, state.q, state.v, state.w))
-        k = writer.frame_count
-        writer.append_frame(state.time, xs, qs, vs, ws)
-        # long-axis angle histogram of this frame (xz plane, 10-degree bins over [0, 180))
-        counts, edges = M.orientation_histogram(M.long_axis_angles(qs.astype(np.float64), semi.astype(np.float64)))
-        writer.write_group_arrays(
-            "orientation", {f"frame_{k:06d}": counts, "edges_deg": edges}, {f"time_{k:06d}": state.time}
-        )
-        if step in sched["render"] or k == 0:
-            # side-view velocity field (mean speed per x-z cell) at the requested times
-            nx = max(4, int(Lx / cell))
-            nz = max(4, int(Lz / cell))
-            spd, xe, ze = M.velocity_field(
-                xs.astype(np.float64), vs.astype(np.float64), bins=(nx, nz), extent=(0.0, Lx, 0.0, Lz)
-            )
-            writer.write_group_arrays("velocity_field", {f"t_{state.time:.4f}": spd, "x_edges": xe, "z_edges": ze})
-        if vtk is not None:
-            out_cfg = cfg.sections["output"]
-            force, torque = _particle_loads(solver, state)
-            vtk.write(
-                state.time,
-                xs,
-                qs,
-                semi,
-                model.exponents.numpy(),
-                vs,
-                ws,
-                meshes=out_cfg["vtk_meshes"],
-                force=force,
-                torque=torque,
-                walls=_current_walls(solver),
-                contacts=contacts if out_cfg["vtk_contacts"] else None,
-            )
-
-    n_ck = [0]
-
-    def checkpoint(pairs: np.ndarray, stopped: str | None = None):
-        """``pairs``: the touching pairs of the current sample (the deposit of the final metrics); ``stopped``:
-        the stop reason, in the final checkpoint (a resume from it only writes the metrics and the summary)."""
-        names = [f"p{k}" for k in range(len(solver._persistent_arrays(state)))]
-        arrays = {nm: a.numpy() for nm, a in zip(names, solver._persistent_arrays(state))}
-        arrays.update({"x": state.x.numpy(), "q": state.q.numpy(), "v": state.v.numpy(), "w": state.w.numpy()})
-        arrays["sample_pairs"] = pairs
-        meta = {
-            "time": state.time,
-            "step": step,
-            "capacity": solver.pairs.capacity,
-            "wall_slots": solver.walls.slots,
-            "persistent_names": names,
-            "narrow_failures": solver.diagnostics.narrow_failures,
-            "narrow_fallbacks": solver.diagnostics.narrow_fallbacks,
-            "E_p0": E_p0,
-            "prep_report": prep_report,
-            "config": cfg.to_toml(),  # the run's own resolved config: a resume must give the same
-            "wall_time_s": wall_before + (time.perf_counter() - t_wall0),  # over all sessions, to this checkpoint
-            "stop_reason": stopped,
-        }
-        write_checkpoint(ck_path, arrays, meta)
-        n_ck[0] += 1
-        if abort_after_checkpoints is not None and n_ck[0] >= abort_after_checkpoints:
-            writer.close()
-            raise RunAborted(f"aborted after {n_ck[0]} checkpoints at t = {state.time:.6g} s")
-
-    diag0 = (solver.diagnostics.narrow_failures, solver.diagnostics.narrow_fallbacks)
-    extra = None  # the last sample's contact data ({"fn": normal forces}), for the VTK contact network
-    if not resuming:
-        solver.evaluate_contacts(state)
-        s, pairs, extra = _sample(solver, state, model, semi_min, diag0)
-        series.append(s)
-        write_frame((pairs, extra["fn"]))
-        checkpoint(pairs)
-    rest = cfg.sections["rest"]
-    t_end = sched["end"] * dt
-    from sqwarp.progress import estimate_stop_time
-
-    ke_rest = rest["ke_ratio"] * max(E_p0, 1e-300)  # the rest criterion's threshold [J]
-    if stopped is None:
-        if cfg.particles:
-            what = f"[run] {model.particle_count} particles to t = {t_end:g} s"
-        else:
-            what = (
-                f"[collapse] {model.particle_count} particles, to rest (deposit kinetic energy < "
-                f"{rest['ke_ratio']:g} E_p0 after t = {rest['min_time']:g} s) or t = {t_end:g} s"
-            )
-        bar.phase(what + (f"; resumed from the checkpoint at t = {state.time:.4f} s" if resuming else ""))
-    step0, t_loop0, t_solver = step, time.perf_counter(), 0.0
-    with _DeferredInterrupt() as sigint:
-        while stopped is None and step < sched["end"]:
-            n = min(sched["series"], sched["end"] - step)
-            t0 = time.perf_counter()
-            solver.simulate(state, n)  # returns after its last host check, i.e. synchronised
-            t_solver += time.perf_counter() - t0
-            step += n
-            state.time = step * dt  # exact multiple of dt (the solver accumulates in floating point)
-            diag = (solver.diagnostics.narrow_failures, solver.diagnostics.narrow_fallbacks)
-            s, pairs, extra = _sample(solver, state, model, semi_min, diag0)
-            diag0 = diag
-            series.append(s)
-            if step % sched["frame"] == 0 or step in sched["render"]:
-                write_frame((pairs, extra["fn"]))
-            t_stop = None  # expected stop: rest, extrapolated from the deposit's kinetic energy (progress.py)
-            if not cfg.particles:
-                ke = series.values["deposit_kinetic_energy"]
-                t_stop = estimate_stop_time(state.time, t_end, series.values["time"], ke, ke_rest, rest["min_time"])
-            bar.update(
-                "collapse" if not cfg.particles else "run",
-                state.time,
-                t_end,
-                step,
-                f"Z = {s['coordination_number']:.2f}",
-                t_stop=t_stop,
-            )
-            if (
-                not cfg.particles
-                and state.time >= rest["min_time"]
-                and s["deposit_kinetic_energy"] < rest["ke_ratio"] * max(E_p0, 1e-300)
-            ):
-                stopped = "rest"
-                break  # before the periodic checkpoint: a checkpoint at rest is the final one, marked so
-            if step % sched["checkpoint"] == 0:
-                checkpoint(pairs)
-            if sigint.requested:  # Ctrl-C: the state at the end of this block, checkpointed, resumes exactly
-                if step % sched["checkpoint"] != 0:
-                    checkpoint(pairs)
-                writer.close()
-                bar.done()
-                raise RunInterrupted(outp, "collapse", state.time)
-    stopped = stopped or "end_time"
-    if pairs is None:  # resumed at the end from an older checkpoint without its sample's pairs: evaluate them
-        solver.evaluate_contacts(state)
-        _, pairs, extra = _sample(solver, state, model, semi_min, diag0)
+    p = _prepare(cfg, device, outp, bar, resume)
+    rec = _Recorder(cfg, outp, device, p, t_wall0, abort_after_checkpoints)
+    if not p.resumed:
+        p.solver.evaluate_contacts(p.state)
+        rec.sample()
+        rec.frame()
+        rec.checkpoint()
+    _announce(cfg, p, bar, rec.sched["end"] * cfg.sections["time"]["dt"])
+    step0, t_loop0 = p.step, time.perf_counter()
+    t_solver = _loop(cfg, p, rec, bar)
     bar.done()
     t_loop = time.perf_counter() - t_loop0
-    frame_times = writer.file["frames/time"]
-    if not frame_times.shape[0] or frame_times[-1] < state.time:  # the final state's frame, once
-        write_frame((pairs, extra["fn"]) if extra is not None else None)
-    checkpoint(pairs, stopped)
-    metrics = _final_metrics(cfg, model, state, pairs, E_p0, prep_report)
-    metrics.update(energy_metrics(series.values, E_p0, state.time))
-    writer.write_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
-    writer.close()
-    wall_session = time.perf_counter() - t_wall0
-    summary = {
-        "metrics": metrics,
-        "stop_reason": stopped,
-        "run": {
-            "sqwarp_version": sqwarp.__version__,
-            "warp_version": wp.__version__,
-            "device": wp.get_device(device).name,
-            # over all sessions of a resumed run (each to the checkpoint the next resumed from), and this one's
-            "wall_time_s": wall_before + wall_session,
-            "session_wall_time_s": wall_session,
-            "collapse_wall_time_s": t_loop,
-            # steps/s of the collapse (or run) phase: with output and checks, and of the solver alone
-            "collapse_steps_per_s": (step - step0) / t_loop if t_loop > 0 else None,
-            "solver_steps_per_s": (step - step0) / t_solver if t_solver > 0 else None,
-            "steps": step,
-            "simulated_time_s": state.time,
-            "particle_count": model.particle_count,
-            "narrow_failures": solver.diagnostics.narrow_failures,
-            "narrow_fallbacks": solver.diagnostics.narrow_fallbacks,
-            "pair_list_rollbacks": solver.diagnostics.rollbacks,
-            "resumed": bool(resuming),
-        },
-        "preparation": prep_report,
-        "config": cfg.to_dict(),
-    }
+    metrics = _finish(cfg, p, rec)
+    timing = {"wall_session": time.perf_counter() - t_wall0, "t_loop": t_loop, "t_solver": t_solver, "step0": step0}
+    summary = _summary(cfg, device, p, metrics, timing)
     _write_summary(outp, summary)
     return RunResult(out=outp, summary=summary, metrics=metrics)

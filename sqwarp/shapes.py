@@ -240,9 +240,10 @@ class Superquadric:
         norm = np.linalg.norm(d, axis=1)
         if np.any(norm == 0.0):
             raise ValueError("u must have nonzero rows (a direction)")
+        from sqwarp._warp import host_query_device
         from sqwarp.kernels.superquadric import support_points
 
-        pts = support_points(d / norm[:, None], (self.a, self.b, self.c), (self.m, self.n))
+        pts = support_points(d / norm[:, None], (self.a, self.b, self.c), (self.m, self.n), host_query_device())
         return pts[0] if single else pts
 
     def support_height(self, u: np.ndarray | list | tuple) -> np.ndarray | float:

@@ -16,6 +16,12 @@ Between blocks of ``check_interval`` steps (``Solver.simulate``) the host reads 
 overflow (pairs were dropped) rolls the block back to its start, grows the list and runs it again, so no contact
 is ever missed; a non-finite state restores the block's start and raises :class:`SimulationError`; narrow-phase
 failures are counted (``diagnostics``).
+
+Run state the solver does not own: the :class:`~sqwarp.state.State`, the :class:`~sqwarp.control.Control` (wall
+motion, gate state) and the :class:`~sqwarp.contacts.Contacts` (pair list, per-pair data and history, wall
+slots), passed as ``solver.step(state, control, contacts)`` / ``solver.simulate(state, steps, control=...,
+contacts=...)``; without them the solver uses the ones it made (``solver.control``, ``solver.contact_set``).
+Each has ``state_dict()`` / ``load_state_dict()``: a checkpoint is a dictionary of named arrays.
 """
 
 from __future__ import annotations
@@ -27,7 +33,8 @@ import numpy as np
 import warp as wp
 
 from sqwarp.contact_data import ContactData
-from sqwarp.contacts import PairList
+from sqwarp.contacts import Contacts
+from sqwarp.control import Control
 from sqwarp.kernels.contact_force import (
     ContactLaw,
     launch_pair_forces,
@@ -46,6 +53,7 @@ from sqwarp.kernels.narrowphase import NarrowphaseSettings, launch_narrowphase, 
 from sqwarp.kernels.superquadric import PRECISIONS
 from sqwarp.kernels.walls import WallArrays, launch_move_walls, launch_wall_forces, make_wall_kernel
 from sqwarp.model import Model
+from sqwarp.pairlist import PairList
 from sqwarp.state import State
 
 
@@ -225,9 +233,13 @@ class Solver:
         self._auto_capacity = capacity is None
         cap = int(capacity) if capacity is not None else max(64, 8 * n)
         self.fused = bool(fused)
-        self.pairs = self._new_pairs(cap)
-        self.contacts = ContactData(cap, self.device, geometry=not self.fused)
-        self.walls = WallArrays(model.walls, n, self.device, slots=wall_slots)
+        wa = WallArrays(model.walls, n, self.device, slots=wall_slots)
+        self.control = Control(model.walls, wa.point, wa.velocity, wa.active)
+        """The wall motion and gate state in use (:class:`~sqwarp.control.Control`; another one may be passed to
+        :meth:`step` / :meth:`simulate`)."""
+        self.contact_set = Contacts(self._new_pairs(cap), ContactData(cap, self.device, geometry=not self.fused), wa)
+        """The contact state in use (:class:`~sqwarp.contacts.Contacts`: pair list, contact data, wall slots;
+        another one may be passed to :meth:`step` / :meth:`simulate`)."""
         self.check_interval = int(check_interval)
         is_cuda = wp.get_device(self.device).is_cuda
         self.use_graph = is_cuda if use_graph is None else (bool(use_graph) and is_cuda)
@@ -253,11 +265,76 @@ class Solver:
         self._graph = None
         self._graph_state = None
         self.graph_error: str | None = None
-        self._built = False
         self._last_grow_step: int | None = None
         self.diagnostics = Diagnostics()
         self._radius_at_onset = False
         self.update_material()
+
+    # ------------------------------------------------------------------------------------------ run-state objects
+    @property
+    def pairs(self) -> PairList:
+        """The pair list of :attr:`contact_set`."""
+        return self.contact_set.pairs
+
+    @pairs.setter
+    def pairs(self, value: PairList) -> None:
+        self.contact_set.pairs = value
+
+    @property
+    def contacts(self) -> ContactData:
+        """The per-pair contact data of :attr:`contact_set` (``contact_set.data``)."""
+        return self.contact_set.data
+
+    @contacts.setter
+    def contacts(self, value: ContactData) -> None:
+        self.contact_set.data = value
+
+    @property
+    def walls(self) -> WallArrays:
+        """The wall kernels' arrays: :attr:`contact_set`'s slot table and :attr:`control`'s motion arrays."""
+        return self.contact_set.walls
+
+    def new_contacts(self) -> Contacts:
+        """A fresh :class:`~sqwarp.contacts.Contacts` for this solver's model (empty pair list of the current
+        capacity, no history, as many wall slots as in use), e.g. for a second state stepped by this solver."""
+        n = self.model.particle_count
+        cap = self.pairs.capacity
+        data = ContactData(cap, self.device, geometry=not self.fused, onset_radius=self._radius_at_onset)
+        wa = WallArrays(self.model.walls, n, self.device, slots=self.walls.slots)
+        wa.set_onset_radius(self._radius_at_onset)
+        return Contacts(self._new_pairs(cap), data, wa)
+
+    def new_control(self) -> Control:
+        """A :class:`~sqwarp.control.Control` with its own copy of the current wall points, velocities and flags."""
+        from dataclasses import replace as copy_wall
+
+        c = self.control
+        walls = [copy_wall(w) for w in self.model.walls]  # its own host-side mirror, too
+        return Control(walls, wp.clone(c.point), wp.clone(c.velocity), wp.clone(c.active))
+
+    def use(self, control: Control | None = None, contacts: Contacts | None = None) -> None:
+        """Step with ``control`` and ``contacts`` from now on, where given (:meth:`step` and :meth:`simulate` call
+        this with their arguments). Changing either invalidates a captured graph."""
+        if contacts is not None and contacts is not self.contact_set:
+            self.contact_set = contacts
+            self._graph = None
+        if control is not None and control is not self.control:
+            self.control = control
+            self._graph = None
+        # the wall kernels take one bundle: its motion arrays are the control's
+        wa, c = self.walls, self.control
+        if wa.velocity is not c.velocity or wa.active is not c.active or wa.point is not c.point:
+            wa.point, wa.velocity, wa.active = c.point, c.velocity, c.active
+            self._graph = None
+
+    def persistent_arrays(self, state: State) -> dict[str, wp.array]:
+        """Every device array a block rollback restores and a checkpoint saves, by name: ``state/...``
+        (:meth:`State.state_dict`), ``control/...`` (:meth:`Control.state_dict`) and ``contacts/...``
+        (:meth:`Contacts.state_dict`). Live arrays, not copies."""
+        out = {f"state/{k}": a for k, a in state.arrays().items()}
+        out.update({f"control/{k}": a for k, a in self.control.arrays().items()})
+        out.update({f"contacts/{k}": a for k, a in self.contact_set.arrays().items()})
+        return out
 
     # ----------------------------------------------------------------------------------------------------- setup
     def update_material(self) -> None:
@@ -353,18 +430,12 @@ class Solver:
         return ACTIVE_MAX_REGISTERS if model.exponent_class is not None and precision == "float32" else None
 
     def set_wall_active(self, index: int, active: bool) -> None:
-        """Switch a wall on or off (host side, between blocks): the gate is removed this way."""
-        a = self.walls.active.numpy()
-        a[index] = 1 if active else 0
-        self.walls.active.assign(a)
-        self.model.walls[index].active = bool(active)
+        """Switch a wall on or off (host side, between blocks): ``self.control.set_wall_active``."""
+        self.control.set_wall_active(index, active)
 
     def set_wall_velocity(self, index: int, velocity) -> None:
-        """Prescribe a wall's velocity [m/s] from now on (host side, between blocks)."""
-        v = self.walls.velocity.numpy()
-        v[index] = np.asarray(velocity, np.float32)
-        self.walls.velocity.assign(v)
-        self.model.walls[index].velocity = tuple(float(c) for c in velocity)
+        """Prescribe a wall's velocity [m/s] from now on: ``self.control.set_wall_velocity``."""
+        self.control.set_wall_velocity(index, velocity)
 
     # ------------------------------------------------------------------------------------------------- the step
     def _new_pairs(self, capacity: int) -> PairList:
@@ -379,8 +450,11 @@ class Solver:
         self.pairs.build(state.x, m.bounding_radius, self.r_max, state.q, m.semi_axes)
         self.contacts.carry_over(self.pairs, outputs)
 
-    def step(self, state: State) -> None:
-        """Advance ``state`` by one time step ``dt`` (launches only; capturable)."""
+    def step(self, state: State, control: Control | None = None, contacts: Contacts | None = None) -> None:
+        """Advance ``state`` by one time step ``dt`` (launches only; capturable), with ``control`` and ``contacts``
+        where given (else the ones in use, :attr:`control` and :attr:`contact_set`; see :meth:`use`)."""
+        if control is not None or contacts is not None:
+            self.use(control, contacts)
         model, dt = self.model, self.dt
         self.pairs.check_displacement(state.x, state.q, model.bounding_radius)
         wp.capture_if(self.pairs.need_rebuild, on_true=lambda: self.rebuild_pairs(state))
@@ -431,20 +505,33 @@ class Solver:
         return self.contacts.elastic
 
     # ------------------------------------------------------------------------------------------------- run loop
-    def _persistent_arrays(self, state: State) -> list[wp.array]:
-        p, c, w = self.pairs, self.contacts, self.walls
-        arrs = [state.x, state.x_res, state.q, state.v, state.w, state.f, state.t, state.dissipated]
-        arrs += [getattr(c, name) for name in c.persistent_names()]
-        # the wall slot table with the histories: the wall kernel clears a slot only when its contact ends
-        arrs += [w.point, w.velocity, w.active, w.hist_xi, w.hist_es, w.hist_rs, w.slot_wall, w.work]
-        arrs += p.persistent_arrays()
-        return arrs
+    def particle_loads(self, state: State) -> tuple[np.ndarray, np.ndarray]:
+        """Net contact + wall force [N] and torque about the centre [N m] on each particle in the current state,
+        float32 (N, 3), world frame, gravity excluded (for the VTK frames).
+
+        The accumulators ``state.f``/``state.t`` are cleared by the integrator at the end of every step, so after
+        a step they hold nothing: the loads are evaluated here as the next step would (the contact stage and the
+        wall kernel with a zero time increment: tangential springs as stored, damping from the current
+        velocities), and every array of the state, the contacts and the walls that the evaluation writes is
+        restored afterwards, so the run continues bitwise as without it (``tests/test_vtk_shapes.py``)."""
+        arrays = {a.ptr: a for a in self.persistent_arrays(state).values() if a.size}
+        for obj in (state, self.contacts, self.walls):
+            arrays.update({a.ptr: a for a in vars(obj).values() if isinstance(a, wp.array) and a.size})
+        saved = [(a, wp.clone(a)) for a in arrays.values()]
+        state.f.zero_()
+        state.t.zero_()
+        self._pair_contacts(state, 0.0)
+        launch_wall_forces(self._wall_kernel, self.model, state, self.walls, self.law_pw, 0.0)
+        f, t = state.f.numpy().copy(), state.t.numpy().copy()  # copies: on the CPU numpy() is a view of the array
+        for a, s in saved:
+            wp.copy(a, s)
+        return f, t
 
     def _snapshot(self, state: State) -> tuple[list[wp.array], list[wp.array]]:
         # block-start copies for rollback; buffers are allocated once per (state, capacity)
-        arrs = self._persistent_arrays(state)
+        arrs = list(self.persistent_arrays(state).values())
         # hist_rs exists under the onset rule only
-        key = (id(state), self.pairs.capacity, self._radius_at_onset, self.walls.slots)
+        key = (id(state), id(self.contact_set), self.pairs.capacity, self._radius_at_onset, self.walls.slots)
         if getattr(self, "_snap_key", None) != key:
             if self.snapshot == "host" and wp.get_device(self.device).is_cuda:
                 self._snap = [wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=True) for a in arrs]
@@ -521,9 +608,9 @@ class Solver:
                 self.step(state)
 
     def _ensure_built(self, state: State) -> None:
-        if not self._built:
+        if not self.contact_set.built:
             self.rebuild_pairs(state)
-            self._built = True
+            self.contact_set.built = True
             if self.pairs.overflowed():
                 self._grow()
                 self.rebuild_pairs(state)
@@ -564,12 +651,16 @@ class Solver:
             self._last_grow_step = None
             self._graph = None
 
-    def simulate(self, state: State, steps: int) -> None:
-        """Advance ``state`` by ``steps`` steps in blocks of ``check_interval``, checking between blocks.
+    def simulate(
+        self, state: State, steps: int, control: Control | None = None, contacts: Contacts | None = None
+    ) -> None:
+        """Advance ``state`` by ``steps`` steps in blocks of ``check_interval``, checking between blocks, with
+        ``control`` and ``contacts`` where given (else the ones in use; see :meth:`use`).
 
         Raises:
             SimulationError: the state became NaN/Inf; ``state`` holds the start of the failing block.
         """
+        self.use(control, contacts)
         self._ensure_built(state)
         done = 0
         while done < steps:

@@ -39,11 +39,32 @@ class State:
         self.time = 0.0
         """Simulated time [s] (host-side bookkeeping)."""
 
+    ARRAYS = ("x", "x_res", "q", "v", "w", "f", "t", "dissipated")
+    """Names of the state's arrays (those of :meth:`state_dict`)."""
+
     def assign(self, other: State) -> None:
         """Copy every array of ``other`` into this state (same N and device)."""
-        for name in ("x", "x_res", "q", "v", "w", "f", "t", "dissipated"):
+        for name in self.ARRAYS:
             wp.copy(getattr(self, name), getattr(other, name))
         self.time = other.time
+
+    def arrays(self) -> dict[str, wp.array]:
+        """The live device arrays of :meth:`state_dict`, by the same names (not copies)."""
+        return {name: getattr(self, name) for name in self.ARRAYS}
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Every array (:attr:`ARRAYS`), copied to the host, by name; :attr:`time` is not included."""
+        return {k: a.numpy().copy() for k, a in self.arrays().items()}
+
+    def load_state_dict(self, d) -> None:
+        """Restore :meth:`state_dict`'s arrays (same N).
+
+        Raises:
+            ValueError: a name is missing, or an array has another shape or dtype than this state's.
+        """
+        from sqwarp.contacts import assign_arrays
+
+        assign_arrays(self.arrays(), d, "particle")
 
     def clone(self) -> State:
         """A deep copy on the same device."""

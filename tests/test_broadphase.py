@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Broad phase (``kernels/broadphase.py``, ``sqwarp.contacts.PairList``) against float64 brute force.
+"""Broad phase (``kernels/broadphase.py``, ``sqwarp.pairlist.PairList``) against float64 brute force.
 
 Pair criterion: ``|x_i - x_j| < r_i + r_j + skin``, decided on the device in float32. The reference is the
 exact O(N^2) test in float64 on the same float32 inputs. The two can disagree only for pairs whose distance
@@ -15,7 +15,7 @@ import pytest
 import warp as wp
 from sqwarp.kernels.broadphase import OBB_EPS, launch_exclusive_scan, obb_overlap, scan_scratch
 
-from sqwarp.contacts import PairList, gather_pair_data
+from sqwarp.pairlist import PairList, gather_pair_data
 
 # Relative half-width of the band of borderline distances (see the module docstring).
 BAND = 1.0e-5

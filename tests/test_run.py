@@ -182,13 +182,30 @@ def test_resume_refuses_mismatched_checkpoint(tmp_path, device):
     with pytest.raises(RunAborted):
         run(_tiny(device), out=out, device=device, progress=False, abort_after_checkpoints=1)
     arrays, meta = read_checkpoint(out / "checkpoint.h5")
-    name = next(n for n in meta["persistent_names"] if arrays[n].dtype == np.int8)
+    name = next(n for n in arrays if n.startswith("contacts/") and arrays[n].dtype == np.int8)
     arrays[name] = arrays[name].astype(np.int32)
     write_checkpoint(out / "checkpoint.h5", arrays, meta)
     before = (out / "checkpoint.h5").read_bytes()
     with pytest.raises(RunDirError, match="another version of sqwarp"):
         run(_tiny(device), out=out, device=device, progress=False, resume=True)
     assert (out / "checkpoint.h5").read_bytes() == before
+
+
+def test_resume_refuses_positional_checkpoint(tmp_path, device):
+    """A checkpoint of the older layout (the solver's arrays under positional names ``p0``, ``p1``, ... instead of
+    the named ``state/``, ``control/``, ``contacts/`` dictionaries) is refused with the same clear error."""
+    from sqwarp.io.h5 import read_checkpoint, write_checkpoint
+
+    out = tmp_path / "positional"
+    with pytest.raises(RunAborted):
+        run(_tiny(device), out=out, device=device, progress=False, abort_after_checkpoints=1)
+    arrays, meta = read_checkpoint(out / "checkpoint.h5")
+    named = sorted(k for k in arrays if k.split("/")[0] in ("state", "control", "contacts"))
+    old = {k: v for k, v in arrays.items() if k not in named}
+    old.update({f"p{k}": arrays[n] for k, n in enumerate(named)})
+    write_checkpoint(out / "checkpoint.h5", old, meta | {"persistent_names": [f"p{k}" for k in range(len(named))]})
+    with pytest.raises(RunDirError, match="another version of sqwarp"):
+        run(_tiny(device), out=out, device=device, progress=False, resume=True)
 
 
 def test_cli_run_and_no_overwrite(tmp_path, capsys, device):

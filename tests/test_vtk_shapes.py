@@ -245,17 +245,15 @@ def _bed(friction: float):
 
 @pytest.mark.parametrize("friction", [0.0, 0.5])
 def test_particle_loads_are_the_solver_forces(friction):
-    """The loads written to the frames (sqwarp.runner._particle_loads) are the force of the next step: m (v' - v)
+    """The loads written to the frames (``Solver.particle_loads``) are the force of the next step: m (v' - v)
     / dt - m g over one step equals them to float32 round-off without friction (with friction they differ by the
     step's tangential-spring increment, a few % here at impact); and evaluating them does not change the run:
     the state after further steps is bitwise that of a run without the evaluation."""
-    from sqwarp.runner import _particle_loads
-
     (m1, s1, sv1), (_, s2, sv2) = _bed(friction), _bed(friction)
     for sv, st in ((sv1, s1), (sv2, s2)):
         sv.simulate(st, 300)
     v0 = s1.v.numpy().copy()
-    f, t = _particle_loads(sv1, s1)
+    f, t = sv1.particle_loads(s1)
     assert int((sv1.contacts.status.numpy() == 1).sum()) > 0 and np.isfinite(t).all()
     for sv, st in ((sv1, s1), (sv2, s2)):
         sv.simulate(st, 1)

@@ -143,8 +143,8 @@ RESULT_DATASETS: dict[str, DatasetDoc] = {
     "velocity_field/x_edges": DatasetDoc("m", "cell edges along x of the velocity fields", "(nx + 1,)", "float64"),
     "velocity_field/z_edges": DatasetDoc("m", "cell edges along z of the velocity fields", "(nz + 1,)", "float64"),
 }
-#: The datasets of ``checkpoint.h5`` (``p*``: the solver's persistent arrays, in ``Solver._persistent_arrays``
-#: order, internal).
+#: The datasets of ``checkpoint.h5`` (``state/*``, ``control/*``, ``contacts/*``: the named arrays of
+#: ``State.state_dict``, ``Control.state_dict`` and ``Contacts.state_dict``, internal).
 CHECKPOINT_DATASETS: dict[str, DatasetDoc] = {
     "x": DatasetDoc("m", "centre of mass, world frame", "(N, 3)", "float32"),
     "q": DatasetDoc("1", "orientation, unit quaternion (x, y, z, w), body-to-world", "(N, 4)", "float32"),
@@ -153,8 +153,17 @@ CHECKPOINT_DATASETS: dict[str, DatasetDoc] = {
     "sample_pairs": DatasetDoc(
         "1", "particle indices of the touching pairs at the checkpoint's sample", "(K, 2)", "int64"
     ),
-    "p*": DatasetDoc(
-        "various", "solver persistent array (internal: state, contact histories, pair list)", "...", "..."
+    "state/*": DatasetDoc(
+        "various", "particle state array by name (State.state_dict: x, x_res, q, v, w, ...)", "(N, ...)", "..."
+    ),
+    "control/*": DatasetDoc(
+        "various",
+        "wall motion and gate state (Control.state_dict: wall_point, wall_velocity, wall_active)",
+        "(W, ...)",
+        "...",
+    ),
+    "contacts/*": DatasetDoc(
+        "various", "pair list, contact histories, wall-contact slots (Contacts.state_dict, internal)", "...", "..."
     ),
 }
 #: The datasets of ``prepared.h5`` (the deposited column, as deposited: float32 from a run).

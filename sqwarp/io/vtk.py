@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sqwarp.quat import rotation_matrices
+
 _VTK_TYPES = {
     np.dtype(np.float32): "Float32",
     np.dtype(np.float64): "Float64",
@@ -240,7 +242,7 @@ def shape_tensor(q: np.ndarray, semi_axes: np.ndarray) -> np.ndarray:
     Returns:
         float64 (N, 9) [m], row-major (xx, xy, xz, yx, ...; symmetric, so also VTK's order).
     """
-    R = _rotation_matrices(np.atleast_2d(q))
+    R = rotation_matrices(np.atleast_2d(q))
     abc = np.atleast_2d(np.asarray(semi_axes, np.float64))
     return np.einsum("nik,nk,njk->nij", R, abc, R).reshape(-1, 9)
 
@@ -259,7 +261,7 @@ def glyph_tensor(q: np.ndarray, semi_axes: np.ndarray) -> np.ndarray:
         float64 (N, 9) [m]: three 3-vectors, VTK's column order (column 0, then 1, then 2) of
         ``[a R e_x, c R e_z, -b R e_y]``.
     """
-    R = _rotation_matrices(np.atleast_2d(q))
+    R = rotation_matrices(np.atleast_2d(q))
     abc = np.atleast_2d(np.asarray(semi_axes, np.float64))
     cols = np.stack([abc[:, 0, None] * R[:, :, 0], abc[:, 2, None] * R[:, :, 2], -abc[:, 1, None] * R[:, :, 1]], 1)
     return cols.reshape(-1, 9)
@@ -298,21 +300,6 @@ def read_pvd(path: str | os.PathLike) -> list[tuple[float, str]]:
 # ---------------------------------------------------------------------- superquadric surfaces
 def _spow(t: np.ndarray, e: np.ndarray) -> np.ndarray:
     return np.sign(t) * np.abs(t) ** e
-
-
-def _rotation_matrices(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) of unit quaternions (N, 4), (x, y, z, w), body-to-world."""
-    q = np.asarray(q, np.float64)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
 
 
 def _template_triangles(nu: int, nv: int) -> np.ndarray:
@@ -386,7 +373,7 @@ def superquadric_mesh(
     ring[..., 1] = abc[:, 1, None, None] * ce[:, :, None] * so[:, None, :]
     ring[..., 2] = abc[:, 2, None, None] * se[:, :, None]
     if q is not None:
-        R = _rotation_matrices(np.atleast_2d(q))
+        R = rotation_matrices(np.atleast_2d(q))
         if len(R) != n:
             raise ValueError(f"q must have N = {n} rows, got {len(R)}")
         body = body @ R.transpose(0, 2, 1)  # row vectors: p_world^T = p_body^T R^T (batched matmul is fast)

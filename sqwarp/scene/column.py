@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from sqwarp.config import Config, column_shape
+from sqwarp.config import SCHEMA, Config, column_shape
 from sqwarp.model import Material, Model, PlaneWall
 
 PHI_RCP = 0.62
@@ -37,23 +37,10 @@ WALL_NAMES = ("floor", "x_lo", "x_hi", "y_lo", "y_hi", "gate")
 
 
 def material_from_config(cfg: Config) -> Material:
-    """The :class:`Material` of a run."""
+    """The :class:`Material` of a run: every key of the config's ``[material]`` section (``SCHEMA["material"]``,
+    the one list of them) is a :class:`Material` field of the same name and meaning."""
     m = cfg.sections["material"]
-    return Material(
-        density=m["density"],
-        youngs_modulus=m["youngs_modulus"],
-        poisson_ratio=m["poisson_ratio"],
-        restitution=m["restitution"],
-        friction=m["friction"],
-        wall_friction=m["wall_friction"],
-        wall_restitution=m["wall_restitution"],
-        wall_youngs_modulus=m["wall_youngs_modulus"],
-        clamp_tension=m["clamp_tension"],
-        curvature_radius_min=m["curvature_radius_min"],
-        curvature_radius_max=m["curvature_radius_max"],
-        curvature_radius_update=m["curvature_radius_update"],
-        rolling_friction=m["rolling_friction"],
-    )
+    return Material(**{k: m[k] for k in SCHEMA["material"]})
 
 
 def tube_walls(cfg: Config) -> list[PlaneWall]:
