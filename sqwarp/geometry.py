@@ -1,6 +1,6 @@
 # SPDX-License-Identifier: Apache-2.0
 """Host-side geometry queries that run the device code (no second implementation): on the CPU, or, where Warp
-has no CPU compiler (a GPU-only installation such as the staged one of ``../shared/gpu``), on the first CUDA
+has no CPU compiler (a GPU-only copy of Warp without its CPU compiler), on the first CUDA
 device (:func:`host_query_device`, defined in :mod:`sqwarp._warp`)."""
 
 from __future__ import annotations
