@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Command line: ``sqwarp demo | run | render``.
+"""Command line: ``sqwarp demo | run | render | study | report`` (the last two: sqwarp.study, sqwarp.report).
 
 Exit status: 0 on success, 2 on bad input (invalid config, non-empty output directory, unknown device; with
 ``--resume``: nothing to resume, a config other than the run's own, ``--overwrite`` too), 1 when the simulation
