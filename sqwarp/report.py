@@ -419,7 +419,7 @@ class _Parts:
     def finding(self, number: int, claim: str, compared: str, values: Sequence[str], note: str = "") -> Finding:
         verdict = combine([c.verdict for c in self.items])
         if self.items and self.missing:  # a verdict on the parts present only: say how many those are
-            verdict += f" (partial: {len(self.items)} of {len(self.items) + len(self.missing)} comparisons)"
+            verdict += f" (partial: {len(self.items)} compared, {len(self.missing)} missing)"
         return Finding(number, claim, compared, "<br>".join(values), verdict, self.items, self.missing, note)
 
 
@@ -473,7 +473,9 @@ def finding_2(study: Study) -> Finding:
         if not cs:
             continue
         parts.missing += [f"{h} B{b:g}" for b in (2.0, 3.0, 4.0, 5.0) if _pick(cs, B=b) is None]
-        for c0, c1 in zip(cs[:-1], cs[1:]):  # each B to the next one present
+        parts.missing += [f"{h} B{c.B:g} (not run)" for c in cs if not c.stat("normalized_runout").ok]
+        done = [c for c in cs if c.stat("normalized_runout").ok]
+        for c0, c1 in zip(done[:-1], done[1:]):  # each B with results to the next one with results
             parts.greater(f"{h} runout B{c0.B:g} > B{c1.B:g}", c0, c1, "normalized_runout")
             parts.greater(f"{h} height B{c1.B:g} > B{c0.B:g}", c1, c0, "normalized_height")
         for key, word in (("normalized_runout", "runout"), ("normalized_height", "height")):
@@ -481,7 +483,7 @@ def finding_2(study: Study) -> Finding:
     return parts.finding(
         2,
         "Runout decreases and height increases as B grows",
-        "A = 1, random orientation: (L_f-L_i)/L_i at B2 > B3 > B4 > B5 (each B present to the next), H_f/H_i the "
+        "A = 1, random orientation: (L_f-L_i)/L_i at B2 > B3 > B4 > B5 (each B with results to the next), H_f/H_i the "
         "reverse; short and tall",
         values,
     )
@@ -631,7 +633,7 @@ def write_findings(findings: Sequence[Finding], study_dir: str | Path) -> list[P
         "Verdict of a claim a > b (means over seeds, stds sa, sb): spread = sqrt(sa^2 + sb^2); holds if a - b > "
         "spread, does not hold if b - a > spread, else within the spread; with a single seed the sign decides, "
         "marked (1 seed). A finding holds if every part holds, does not hold if any part does not hold; a verdict "
-        "on some of its comparisons only (cases not run) says how many (partial: k of n).\n\n"
+        "on some of its comparisons only (cases not run) says how many (partial: k compared, m missing).\n\n"
     )
     md.write_text(
         "# Findings of Jin, Ye & Sun (2025) checked against this study\n\n" + rule + findings_markdown(findings)

@@ -271,7 +271,7 @@ def test_finding_within_spread(tmp_path: Path) -> None:
 def test_partial_verdict_counts_its_comparisons(tmp_path: Path) -> None:
     """Reference: a B-series study whose tall columns have not run yet (their rows pending, without metrics):
     finding 2's verdict rests on the 6 short comparisons (B2 > B3 > B4 > B5 for runout and the reverse for
-    height) of its 12, and says so; the markdown shortens the list of the 6 missing ones."""
+    height) and says so, naming the 4 tall cases without results."""
     root = make_study(tmp_path, holds_model, _b_cases(), h5=False)
     doc = json.loads((root / "study.json").read_text())
     for r in doc["rows"]:
@@ -281,8 +281,8 @@ def test_partial_verdict_counts_its_comparisons(tmp_path: Path) -> None:
             r["status"] = "pending"
     (root / "study.json").write_text(json.dumps(doc))
     f = R.evaluate_findings(R.read_study_dir(root))[1]
-    assert f.verdict == "holds (partial: 6 of 12 comparisons)"
-    assert len(f.missing) == 6 and "6 in all" in R.findings_markdown([f])
+    assert f.verdict == "holds (partial: 6 compared, 4 missing)"
+    assert f.missing == [f"tall B{b} (not run)" for b in (2, 3, 4, 5)]
 
 
 def test_single_seed_marked(tmp_path: Path) -> None:
