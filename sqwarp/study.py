@@ -239,6 +239,16 @@ def _group_cases(k: int, g: Mapping[str, Any], common: Mapping[str, Any]) -> lis
     return cases
 
 
+def _read_toml(p: Path, missing: str) -> dict[str, Any]:
+    """The parsed TOML file ``p``; StudyError (``missing: p``, or naming the TOML error) otherwise."""
+    if not p.is_file():
+        raise StudyError(f"{missing}: {p}")
+    try:
+        return tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyError(f"{p}: not valid TOML: {exc}") from None
+
+
 def load_study(path: str | os.PathLike, out: str | os.PathLike) -> Study:
     """Read a study file, expand its cases and validate every (case, seed) config.
 
@@ -247,12 +257,7 @@ def load_study(path: str | os.PathLike, out: str | os.PathLike) -> Study:
             config is invalid (the message names the case, the seed and the config key).
     """
     p = Path(path)
-    if not p.is_file():
-        raise StudyError(f"no such study file: {path}")
-    try:
-        raw = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise StudyError(f"{path}: not valid TOML: {exc}") from None
+    raw = _read_toml(p, "no such study file")
     for key in raw:
         if key not in ("study", "set", "group"):
             raise StudyError(f"{path}: unknown section {key!r}; allowed: study, set, group")
@@ -269,13 +274,7 @@ def load_study(path: str | os.PathLike, out: str | os.PathLike) -> Study:
         raise StudyError(f"study.seeds: {seeds!r} must be distinct non-negative integers")
     base: dict[str, Any] = {}
     if "base" in st:
-        bp = (p.parent / str(st["base"])).resolve()
-        if not bp.is_file():
-            raise StudyError(f"study.base: no such config file: {bp}")
-        try:
-            base = tomllib.loads(bp.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise StudyError(f"study.base: {bp} is not valid TOML: {exc}") from None
+        base = _read_toml((p.parent / str(st["base"])).resolve(), "study.base: no such config file")
     common = {_check_dotted("set", k): v for k, v in dict(raw.get("set", {})).items()}
     groups = raw.get("group", [{}])
     if not isinstance(groups, list):
@@ -603,10 +602,10 @@ def _row(study: Study, t: Task) -> dict[str, Any]:
             wall_time_s=r.get("wall_time_s"),
             error="",
         )
-    else:
-        info = json.loads(failed.read_text()) if failed.exists() else {"error": "not run"}
-        row.update(status="failed" if failed.exists() else "pending", error=info.get("error", ""))
-    row["attempts"] = json.loads(failed.read_text()).get("attempts") if failed.exists() else None
+    info = json.loads(failed.read_text()) if failed.exists() else {}
+    if not summ.exists():
+        row.update(status="failed" if info else "pending", error=info.get("error", "not run"))
+    row["attempts"] = info.get("attempts")
     return row
 
 
