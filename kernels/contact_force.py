@@ -2,7 +2,7 @@
 """Hertz-Mindlin contact law with restitution-mapped damping and Coulomb friction with tangential history, and
 the particle-particle force kernel that applies it to every touching pair (atomic adds on both bodies).
 
-Law (verification-data.md section 1, LIGGGHTS/Tsuji form), for overlap delta > 0 and effective radius R*,
+Law (Hertz-Mindlin, LIGGGHTS/Tsuji form; docs/references.md), for overlap delta > 0 and effective radius R*,
 reduced mass m*, effective moduli E*, G*:
 
 * normal elastic ``F_e = K delta^(3/2)``, ``K = 4/3 E* sqrt(R*)``;

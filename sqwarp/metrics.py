@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """Deposit and time-series metrics of a granular column collapse (host side, numpy, float64).
 
-Geometry of the collapse box (project convention, ``shared/spec/paper-case.md``): the floor is ``z = 0``,
+Geometry of the collapse box (the box of Jin, Ye & Sun 2025; ``docs/reproduction.md``): the floor is ``z = 0``,
 the left wall ``x = 0``, the gate is at ``x = L_i``; the column initially fills ``[0, L_i]`` in x and
 ``[0, W]`` in y and flows towards +x. All lengths are in metres and all positions are measured from these
 planes, so a runout ``L_f`` is a distance from the left wall and ``(L_f - L_i) / L_i`` the normalised runout.

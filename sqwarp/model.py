@@ -25,7 +25,7 @@ class Material:
     ``restitution`` is the *input* coefficient e mapped to the Hertz damping ratio
     beta = ln e / sqrt(ln^2 e + pi^2) (Tsuji/LIGGGHTS form). With ``clamp_tension`` (the default) the normal
     force is clamped at zero, so no contact pulls; for one head-on Hertz impact this realises a larger
-    restitution than e (0.5 -> 0.550, 0.2 -> 0.325; see README and verification-data.md section 1.2). With
+    restitution than e (0.5 -> 0.550, 0.2 -> 0.325; docs/references.md, [D2]). With
     ``clamp_tension=False`` the realised restitution equals e.
     """
 
@@ -94,7 +94,7 @@ class Material:
 
 def damping_factor(e: float) -> float:
     """sqrt(5) |beta| with beta = ln e / sqrt(ln^2 e + pi^2): the Hertz damping coefficient is
-    ``damping * sqrt(K m*) * delta^(1/4)`` with K = 4/3 E* sqrt(R*) (verification-data.md section 1)."""
+    ``damping * sqrt(K m*) * delta^(1/4)`` with K = 4/3 E* sqrt(R*) (Tsuji et al. 1992; docs/references.md)."""
     if not (0.0 < e <= 1.0):
         raise ValueError(f"restitution must lie in (0, 1], got {e}")
     if e == 1.0:
@@ -255,7 +255,7 @@ class Model:
 
     def rayleigh_time_step(self) -> float:
         """Rayleigh time dt_R = pi R sqrt(rho/G) / (0.1631 nu + 0.8766) with R the smallest semi-axis of all
-        particles [s] (LIGGGHTS' superquadric convention, verification-data.md section 1.1)."""
+        particles [s] (LIGGGHTS' superquadric convention; docs/references.md, [D5])."""
         mat = self.material
         props = {"youngs_modulus": mat.youngs_modulus, "poisson_ratio": mat.poisson_ratio, "density": mat.density}
         return min(rayleigh_time(s, props) for s in set(self.shapes))

@@ -12,7 +12,7 @@ from typing import Any
 
 
 def rayleigh_time(shape, material: Mapping[str, Any]) -> float:
-    """Rayleigh time step of one shape (smallest semi-axis as R) [s] (verification-data 1.1).
+    """Rayleigh time step of one shape (smallest semi-axis as R) [s] (LIGGGHTS; docs/references.md, [D5]).
 
     Args:
         shape: An object with semi-axes ``a``, ``b``, ``c`` [m] (a :class:`~sqwarp.shapes.Superquadric`).

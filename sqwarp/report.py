@@ -10,7 +10,7 @@ configuration fields and the run's scalar metrics; aggregate: one per case) and 
 - ``summary_table.md`` there (per case: seeds, normalised runout and height, energy balance, narrow-phase
   failures, wall time, device),
 - ``findings.md`` and ``findings.json`` in the study directory: the five findings of the paper
-  (``shared/spec/paper-case.md``) checked against the study's numbers, one verdict each.
+  (as ``docs/report.md`` states them) checked against the study's numbers, one verdict each.
 
 Statistics over seeds are recomputed from the rows with status ``done`` (mean, sample standard deviation with
 ddof = 1, undefined for a single seed): the definition of ``study.json``'s aggregate. Metrics a row lacks but the

@@ -980,7 +980,7 @@ def run(
     progress: bool = True,
     abort_after_checkpoints: int | None = None,
 ) -> RunResult:
-    """Run one simulation and write its run directory (see ``interfaces.md``: result.h5, summary.json, vtk/,
+    """Run one simulation and write its run directory (see README, "The run directory": result.h5, summary.json, vtk/,
     checkpoint.h5; rendering is separate, :func:`sqwarp.render.render_run`).
 
     Args:

@@ -5,8 +5,8 @@ law, integrator): rest poses on a floor and free binary collisions.
 Independent references:
 
 * rest height: the support function of an m = n = B body, h(u) = (|a u_x|^q + |b u_y|^q + |c u_z|^q)^(1/q),
-  q = B/(B - 1) (verification-data.md section 3.3), evaluated here in float64 from the closed form, minus the
-  static Hertz overlap, weight = K delta^(3/2) with K = 4/3 E* sqrt(R*) (section 1) and R* the clamped curvature
+  q = B/(B - 1) (docs/references.md, [D4]), evaluated here in float64 from the closed form, minus the
+  static Hertz overlap, weight = K delta^(3/2) with K = 4/3 E* sqrt(R*) ([D1]) and R* the clamped curvature
   radius;
 * collisions: conservation of linear and angular momentum (pairwise equal and opposite forces with both lever arms
   to one contact point) and of energy (frictionless, undamped, gravity-free).
@@ -71,7 +71,7 @@ def rotation(q: np.ndarray) -> np.ndarray:
 
 def support_height(s: Superquadric, u: np.ndarray) -> float:
     """h(u) = (|a u_x|^q + |b u_y|^q + |c u_z|^q)^(1/q), q = B/(B - 1), for a body-frame unit vector u [m]
-    (verification-data 3.3; closed form, float64, independent of the device support function)."""
+    ([D4]; closed form, float64, independent of the device support function)."""
     assert s.m == s.n
     q = s.n / (s.n - 1.0)
     u = np.asarray(u, np.float64) / np.linalg.norm(u)
@@ -108,7 +108,7 @@ def hertz_K(E_star: float, R: float) -> float:
 
 def hertz_duration(E_star: float, R: float, m_star: float, v: float) -> float:
     """Elastic Hertz contact duration t_c = 2.9432 delta_max / v, delta_max = (15 m* v^2 / (16 E* sqrt R))^(2/5)
-    [s] (verification-data 1)."""
+    [s] (Johnson 1985; docs/references.md, [D1])."""
     dmax = (15.0 * m_star * v * v / (16.0 * E_star * math.sqrt(R))) ** 0.4
     return 2.9432 * dmax / v
 
@@ -156,7 +156,7 @@ def test_cube_drop_on_edge_or_corner_ends_face_down(device, pose):
     down (tilted a few degrees off the symmetric pose so it cannot balance) must end at rest face down.
 
     Reference: face down is the only stable rest pose of a cube; at rest the centre height is the support
-    height h(-z_body) (verification-data 3.3, closed form; a for exact face down) minus the static Hertz overlap.
+    height h(-z_body) ([D4], closed form; a for exact face down) minus the static Hertz overlap.
     Tolerances:
     * orientation: one body axis within 2 degrees of z. At rest the support point must lie below the centre;
       for B = 8 it sits at ~a tan(theta)^(1/7) from the face centre (0.56 a at 1 degree), so any visible tilt is
@@ -239,8 +239,8 @@ def test_locked_prolate_ellipsoid_rest_height(device, tilt_deg):
     horizontal (rotation about y), dropped 0.2 mm onto the floor (E = 1 MPa, e = 0.3): the rest height of its
     centre is h(-z_body) - delta, and the locked orientation stays bit-identical.
 
-    Reference: support height h = sqrt(a^2 cos^2 t + c^2 sin^2 t) (verification-data 3.3 with q = 2) and static
-    Hertz overlap (section 1) with R* = the clamped mean-curvature radius of the ellipsoid at the support point
+    Reference: support height h = sqrt(a^2 cos^2 t + c^2 sin^2 t) ([D4] with q = 2) and static
+    Hertz overlap ([D1]) with R* = the clamped mean-curvature radius of the ellipsoid at the support point
     (closed form, float64). Tolerances: delta must lie in the interval for R* in [0.3, 10] r_v, and in
     [((W - F_d)/K(R*))^(2/3), ((W + F_d)/K(R*))^(2/3)] for the exact R*, F_d the residual-dashpot bound of
     :func:`rest_overlap_bounds`; both widened by 8 float32 ulp of the height.

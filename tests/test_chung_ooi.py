@@ -2,8 +2,8 @@
 """Chung & Ooi (2011) DEM benchmarks 1-7 run through the full superquadric path (narrow phase, contact law,
 walls, integrator) with A = 1, B = 2 particles, i.e. spheres described as superquadrics.
 
-References: verification-data.md section 2 (Hertz closed forms of section 2.3, the restitution table of
-section 1.2, the rigid-body impulse limits of sections 2.4-2.5). Time steps are t_c / 200 or finer, so the
+References: Chung & Ooi (2011) tests 1-7 (docs/references.md): the Hertz closed forms [D1], the restitution
+table [D2] and the rigid-body impulse limits [D3] computed for them. Time steps are t_c / 200 or finer, so the
 sampled peak overlap and force are within (pi dt / t_c)^2 / 2 < 2e-4 of the continuous peak, and contact
 durations found by linear interpolation of the zero crossings are accurate to O(dt^2 / t_c^2). The symplectic
 Euler integrator conserves the Hertz energy to O(dt / t_c) per impact, about 0.5 %, which is why the elastic
@@ -24,7 +24,7 @@ from sqwarp.state import State
 
 
 def hertz_peak(E_star: float, R_star: float, m_star: float, v: float) -> tuple[float, float, float]:
-    """delta_max, F_max, t_c of an elastic Hertz impact at approach speed v (verification-data 1)."""
+    """delta_max, F_max, t_c of an elastic Hertz impact at approach speed v (Johnson 1985; [D1])."""
     K = 4.0 / 3.0 * E_star * math.sqrt(R_star)
     dmax = (15.0 * m_star * v * v / (16.0 * E_star * math.sqrt(R_star))) ** 0.4
     return dmax, K * dmax**1.5, 2.9432 * dmax / v
@@ -64,7 +64,7 @@ def _duration(ov: np.ndarray, dt: float) -> float:
 
 
 def test_co1_two_spheres_elastic(device):
-    """CO-1: glass spheres R = 0.01 m at +-10 m/s, e = 1 (verification-data 2.3: delta_max 274.1 um,
+    """CO-1: glass spheres R = 0.01 m at +-10 m/s, e = 1 (Chung & Ooi 2011, test 1; [D1]: delta_max 274.1 um,
     F_max 10.70 kN, t_c 40.34 us). Peak overlap, peak force and duration within 1 % (see module docstring);
     the rebound speed equals the approach speed within 1 % (e = 1, energy drift O(dt/t_c))."""
     R = 0.01
@@ -90,7 +90,7 @@ def test_co1_two_spheres_elastic(device):
 
 
 def test_co2_sphere_rigid_wall_elastic(device):
-    """CO-2: Al alloy sphere (nu 0.30) R = 0.1 m at 0.2 m/s on a rigid plane (verification-data 2.3: 49.72 um,
+    """CO-2: Al alloy sphere (nu 0.30) R = 0.1 m at 0.2 m/s on a rigid plane (Chung & Ooi test 2; [D1]: 49.72 um,
     11.37 kN, 731.6 us), e = 1. Peak overlap, peak force, duration within 1 %."""
     R = 0.1
     mat = Material(
@@ -118,7 +118,7 @@ def test_co2_sphere_rigid_wall_elastic(device):
     assert st.v.numpy()[0, 2] == pytest.approx(0.2, rel=1e-2)
 
 
-# e_in -> realised e_out, tension allowed and force clamped >= 0 (verification-data 1.2, RK4 reference)
+# e_in -> realised e_out, tension allowed and force clamped >= 0 (RK4 reference, docs/references.md [D2])
 RESTITUTION_TABLE = [
     (0.2, 0.2000, 0.3249),
     (0.5, 0.5000, 0.5503),
@@ -130,7 +130,7 @@ RESTITUTION_TABLE = [
 @pytest.mark.parametrize("clamp", [True, False], ids=["clamped", "tension"])
 def test_co3_restitution(device, clamp):
     """CO-3: Al oxide sphere R = 2.5 mm at 3.9 m/s on a rigid plane, e_in in {0.2, 0.5, 0.8, 0.9}. Realised
-    restitution within 5e-3 of the RK4 table of verification-data 1.2 (clamped column when the tension clamp is
+    restitution within 5e-3 of the RK4 table [D2] of docs/references.md (clamped column when the tension clamp is
     on, e_in when tension is allowed); the 5e-3 covers the O(dt/t_c) = 0.25 % energy error of the integrator at
     dt = t_c/400."""
     R = 0.0025
@@ -160,7 +160,7 @@ def test_co3_restitution(device, clamp):
 
 
 def _oblique_rigid(theta_deg: float, V: float, mu: float, e: float, R: float):
-    """Rigid-body impulse solution (verification-data 2.4): v_t', omega', rebound angle (deg)."""
+    """Rigid-body impulse solution (Maw, Barber & Fawcett 1976; [D3]): v_t', omega', rebound angle (deg)."""
     th = math.radians(theta_deg)
     vt, vn = V * math.sin(th), V * math.cos(th)
     if math.tan(th) < 3.5 * mu * (1 + e):
@@ -175,10 +175,9 @@ def _oblique_rigid(theta_deg: float, V: float, mu: float, e: float, R: float):
 def test_co4_oblique_impact(device):
     """CO-4: Al oxide sphere R = 2.5 mm, |V| = 3.9 m/s, mu = 0.092, e = 0.98 on a wall of the same material,
     incidence 40-80 deg. Tangential restitution e_t, rebound spin and contact-patch rebound angle within 2 % of
-    the rigid-body gross-sliding solution (verification-data 2.4 suggests 1-2 % for theta >= 40 deg: Mindlin
+    the rigid-body gross-sliding solution ([D3]; within 1-2 % expected for theta >= 40 deg: Mindlin
     compliance makes the contact stick briefly near the end, which the rigid limit ignores). The rigid formulas
-    use the realised normal restitution of the run (0.9801 with the default tension clamp, verification-data
-    1.2)."""
+    use the realised normal restitution of the run (0.9801 with the default tension clamp, [D2])."""
     R = 0.0025
     V, mu, e = 3.9, 0.092, 0.98
     mat = Material(
@@ -216,7 +215,7 @@ def test_co4_oblique_impact(device):
 
 def test_co5_gross_sliding_spin(device):
     """CO-5: sphere on a plane at constant v_n = 5 m/s and large v_t (x = v_t/(mu v_n) in {10, 20}), e = 1,
-    mu = 0.3, steel on a rigid wall. In gross sliding (rigid-body impulse theory, verification-data 2.2)
+    mu = 0.3, steel on a rigid wall. In gross sliding (rigid-body impulse theory, [D3])
     R omega'/(mu V_n) = -(5/2)(1 + e) = -5 and V'_s/(mu V'_n) = x - 3.5 (1 + e)/e = x - 7, within 1 %.
     The radius is 5 mm instead of Kratos' 1e-5 m so the float32 positions resolve the overlap."""
     R = 0.005
@@ -254,7 +253,7 @@ def test_co5_gross_sliding_spin(device):
 def test_co6_spinning_sphere_sliding(device):
     """CO-6: Al alloy sphere R = 0.1 m, v_n = 0.2 m/s, mu = 0.4, e = 0.5, with a spin that makes the contact
     slide throughout (tan theta_i = V_s/V_n in {3, 6, 10}, above 3.5 mu (1 + e) = 2.1). Rigid-body reference
-    (verification-data 2.5): beta = -V'_s/V_s = x - 1 with x = 3.5 mu (1 + e) V_n / V_s, within 1 %, using the
+    ([D3]): beta = -V'_s/V_s = x - 1 with x = 3.5 mu (1 + e) V_n / V_s, within 1 %, using the
     run's realised normal restitution e (0.550 with the default tension clamp). The clamp matters here: with
     tension allowed the normal impulse includes an attractive tail that Coulomb friction (capped by the
     compressive force) does not see, so the impulse ratio is not mu."""
@@ -294,7 +293,7 @@ def test_co6_spinning_sphere_sliding(device):
 def test_co7_counter_spin_no_slip(device):
     """CO-7: two identical Al alloy spheres R = 0.1 m at +-0.2 m/s with equal and opposite spins, so the contact
     points move together: no tangential relative motion, so no friction force and omega' = omega_0, V'_t = 0
-    (verification-data 2.2, Kratos benchmark 7 identity line). Tolerance: float32 round-off of omega, 1e-5
+    (Chung & Ooi test 7; Kratos' benchmark 7 identity line). Tolerance: float32 round-off of omega, 1e-5
     relative (no physical tolerance: the tangential force is identically zero up to round-off)."""
     R = 0.1
     mat = Material(density=2700.0, youngs_modulus=7.0e10, poisson_ratio=0.33, restitution=0.5, friction=0.4)

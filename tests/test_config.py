@@ -1,6 +1,6 @@
 # SPDX-License-Identifier: Apache-2.0
 """Config validation: every malformed config is rejected before any work with a message naming the key, the CLI
-exits with status 2 and writes nothing (interfaces.md, "Bad input")."""
+exits with status 2 and writes nothing (README, "Bad input and failures"; docs/config.md)."""
 
 from __future__ import annotations
 
@@ -110,7 +110,7 @@ BAD = [
 
 @pytest.mark.parametrize("desc,cfg,key", BAD, ids=[b[0] for b in BAD])
 def test_bad_config_names_key(desc, cfg, key):
-    """Each malformed config raises ConfigError whose message names the offending key path (interfaces.md)."""
+    """Each malformed config raises ConfigError whose message names the offending key path (docs/config.md)."""
     with pytest.raises(ConfigError) as ei:
         load_config(cfg)
     assert key in str(ei.value), str(ei.value)

@@ -65,7 +65,7 @@ def _sample(t: float, extra: tuple[str, ...] = ()) -> dict:
 
 
 def test_result_writer_layout_and_flush(tmp_path):
-    """Reference: interfaces.md's required names/shapes/dtypes, and the written data itself (per-particle
+    """Reference: docs/hdf5.md's required names/shapes/dtypes, and the written data itself (per-particle
     frames stored as float32, so they equal ``input.astype(float32)`` exactly; time and series float64).
     After every append the file is opened by a second reader (locking off, as ``sqwarp render`` on a running
     run does) and must show all data so far: flush-per-frame is the crash-safety contract."""

@@ -84,7 +84,7 @@ def tiny_run(tmp_path_factory, device):
 
 
 def test_run_directory_complete(tiny_run):
-    """The run directory holds everything interfaces.md requires: result.h5 with the required datasets and
+    """The run directory holds everything README "The run directory" lists: result.h5 with the required datasets and
     attributes, summary.json with the run info and physical metrics (L_f > L_i, H_f <= H_i), VTK frames and a PVD
     that PyVista opens, the prepared column and the checkpoint."""
     out = tiny_run.out

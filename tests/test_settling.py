@@ -151,7 +151,7 @@ A pair's approach speed can exceed it, but t_c ~ v^(-1/5), so even twice this sp
 
 
 def _contact_time_min(shape: Superquadric, mat: Material) -> float:
-    """Shortest Hertz contact duration t_c = 2.9432 delta_max / v at ``V_IMPACT`` [s] (verification-data 1):
+    """Shortest Hertz contact duration t_c = 2.9432 delta_max / v at ``V_IMPACT`` [s] (docs/references.md, [D1]):
     the stiffest contact has the largest clamped radius (``curvature_radius_max`` r_v, flat faces); the
     particle-particle pair (R* = r_max r_v / 2, m* = m / 2, E*) is shorter than the wall pair (R* = r_max r_v,
     m* = m, E*_wall = E* for a wall of the particle material)."""

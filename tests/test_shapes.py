@@ -1,6 +1,6 @@
 # SPDX-License-Identifier: Apache-2.0
 """Tests of ``sqwarp.shapes.Superquadric``: closed-form volume, inertia, sizing and bounding radius against
-independent formulas, printed reference values (``verification-data.md`` section 3), float64 Monte Carlo and
+independent formulas, printed reference values (``docs/references.md``, [D4]), float64 Monte Carlo and
 dense surface searches; the (float32, device-code) support point against the surface equation, a dense
 search and the dual-norm closed form."""
 
@@ -25,7 +25,7 @@ def beta_fn(x: float, y: float) -> float:
 
 
 def dirichlet_mass_props(a: float, b: float, c: float, B: float) -> tuple[float, np.ndarray]:
-    """m = n = B (verification-data 3.1, right column): V = 8abc G(1+1/B)^3/G(1+3/B), I = abc M2 (..)."""
+    """m = n = B (Dirichlet integral, [D4]): V = 8abc G(1+1/B)^3/G(1+3/B), I = abc M2 (..)."""
     g = math.gamma
     V = 8.0 * a * b * c * g(1.0 + 1.0 / B) ** 3 / g(1.0 + 3.0 / B)
     M2 = 8.0 * g(3.0 / B) * g(1.0 / B) ** 2 / (B**3 * g(1.0 + 5.0 / B))
@@ -104,9 +104,9 @@ def radius2(p: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("B", [2.0, 2.5, 3.0, 4.0, 5.0, 8.0, 20.0])
 @pytest.mark.parametrize("abc", [(1.0, 1.0, 1.0), (1.0, 1.0, 1.0 / 3.0), (1.0, 1.0, 3.0), (0.3, 0.7, 1.9)])
 def test_volume_inertia_vs_dirichlet(B: float, abc: tuple[float, float, float]) -> None:
-    """Reference: the m = n = B Dirichlet-integral closed forms (verification-data 3.1, right column), a
-    different formula from the package's Jaklic Beta-function form. Tolerance 1e-10 relative (the criterion of
-    verification-data section 5); both are a handful of float64 Gamma evaluations, round-off ~1e-14."""
+    """Reference: the m = n = B Dirichlet-integral closed forms (docs/references.md, [D4]), a
+    different formula from the package's Jaklic Beta-function form. Tolerance 1e-10 relative (far above the
+    round-off of either form); both are a handful of float64 Gamma evaluations, round-off ~1e-14."""
     a, b, c = abc
     s = Superquadric(a, b, c, B, B)
     V, I = dirichlet_mass_props(a, b, c, B)
@@ -136,7 +136,7 @@ def test_volume_inertia_vs_nested_slicing(shape: tuple[float, ...]) -> None:
 
 
 def test_mixed_case_printed_values() -> None:
-    """Reference: verification-data 3.1 mixed case a, b, c = 1, 1.5, 2, n1 = n = 3, n2 = m = 6:
+    """Reference: the mixed case of [D4] (docs/references.md), a, b, c = 1, 1.5, 2, n1 = n = 3, n2 = m = 6:
     V = 18.64703, I = (30.08964, 23.65382, 16.73314) at unit density. Tolerance: half a unit of the last
     printed digit (5e-6)."""
     s = Superquadric(1.0, 1.5, 2.0, m=6.0, n=3.0)
@@ -144,7 +144,7 @@ def test_mixed_case_printed_values() -> None:
     np.testing.assert_allclose(s.inertia(1.0), [30.08964, 23.65382, 16.73314], rtol=0, atol=5e-6)
 
 
-# verification-data 3.1 unit-superball table: B, V/8, I/(m a^2), bounding radius / a; B = inf as B = 1e9 (the
+# unit-superball table of docs/references.md [D4]: B, V/8, I/(m a^2), bounding radius / a; B = inf as B = 1e9 (the
 # limit is approached as O(1/B), ~1e-9 there, far below the printed 5e-6).
 UNIT_TABLE = [
     (2.0, 0.52360, 0.40000, 1.00000),
@@ -160,7 +160,7 @@ UNIT_TABLE = [
 
 @pytest.mark.parametrize("B,v8,inorm,rb", UNIT_TABLE)
 def test_unit_superball_table(B: float, v8: float, inorm: float, rb: float) -> None:
-    """Reference: verification-data 3.1 unit-superball table (V/8, I/(m a^2) on every principal axis, bounding
+    """Reference: the unit-superball table of [D4] (V/8, I/(m a^2) on every principal axis, bounding
     radius 3^(1/2 - 1/B)). Tolerance: half a unit of the fifth printed decimal (5e-6)."""
     s = Superquadric(1.0, 1.0, 1.0, B, B)
     assert abs(s.volume / 8.0 - v8) <= 5e-6
@@ -204,7 +204,7 @@ def test_volume_inertia_monte_carlo(shape: Superquadric) -> None:
 @pytest.mark.parametrize("A", [1.0 / 3.0, 0.5, 1.0, 2.0, 3.0])
 @pytest.mark.parametrize("B", [2.0, 3.0, 4.0, 6.0, 8.0])
 def test_from_aspect_sizing(A: float, B: float) -> None:
-    """Reference: verification-data 3.2, a = (pi d^3 / (48 A k(B)))^(1/3) with k(B) = G(1+1/B)^3/G(1+3/B),
+    """Reference: volume-equivalent sizing ([D4]), a = (pi d^3 / (48 A k(B)))^(1/3) with k(B) = G(1+1/B)^3/G(1+3/B),
     V = pi d^3/6, m = rho pi d^3/6, I/(m a^2) = r(B)(1 + A^2), r(B)(1 + A^2), 2 r(B), r = M2/(8k).
     Tolerance 1e-12 relative: all float64 closed forms, round-off ~1e-15 (1e-10 for the inertia ratios, the
     Dirichlet form's M2 being a different Gamma product)."""
@@ -260,7 +260,7 @@ def test_bounding_radius_vs_dense_search(s: Superquadric) -> None:
 @pytest.mark.parametrize("A", [1 / 3, 0.5, 1.0, 2.0, 3.0])
 @pytest.mark.parametrize("B", [2.0, 3.0, 4.0, 6.0, 8.0])
 def test_bounding_radius_closed_form_32(A: float, B: float) -> None:
-    """Reference: verification-data 3.2: R = max(a, c) for B = 2, else max(c, (2 a^p + c^p)^((B-2)/(2B))) with
+    """Reference: the bounding radius of [D4]: R = max(a, c) for B = 2, else max(c, (2 a^p + c^p)^((B-2)/(2B))) with
     p = 2B/(B-2); for A = 1, 3^(1/2 - 1/B) a. Tolerance 1e-13 relative: the package evaluates the general
     (m, n) dual-norm form with different float64 arithmetic; powers up to p = 6 amplify round-off to
     ~1e-15."""
@@ -351,7 +351,7 @@ def test_support_maximises_vs_dense_search(s: Superquadric) -> None:
     ids=[i for i, x in zip(SUPPORT_IDS, SUPPORT_SHAPES, strict=True) if x.m == x.n],
 )
 def test_support_height_dual_norm(s: Superquadric) -> None:
-    """Reference: verification-data 3.3, h(u) = (|a u_x|^q + |b u_y|^q + |c u_z|^q)^(1/q), q = B/(B - 1), for
+    """Reference: the support function of [D4], h(u) = (|a u_x|^q + |b u_y|^q + |c u_z|^q)^(1/q), q = B/(B - 1), for
     m = n = B, in float64; also h(-n) is the centre height above a plane with upward normal n. Tolerance: the
     float32 budget of the support value, 10 eps32 h."""
     u = directions(500, seed=3)
@@ -394,7 +394,7 @@ def test_support_ellipsoid_closed_form(abc: tuple[float, float, float]) -> None:
     ],
 )
 def test_invalid_superquadric(kwargs: dict, name: str) -> None:
-    """Reference: the interface contract (interfaces.md, Bad input): out-of-range values raise ValueError
+    """Reference: the interface contract (README, "Bad input and failures"): out-of-range values raise ValueError
     naming the parameter and the allowed range. Exact message check."""
     with pytest.raises(ValueError, match=rf"^{name} must be a finite number (> 0|>= 2)"):
         Superquadric(**kwargs)

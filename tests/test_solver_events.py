@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Run-time events handled by the solver (interfaces.md, "Bad input"): pair-list overflow is rolled back, grown
+"""Run-time events handled by the solver (README, "Bad input and failures"): pair-list overflow is rolled back, grown
 and rerun without losing a contact; a non-finite state stops the run with the last good state restored;
 narrow-phase failures are counted."""
 
@@ -348,7 +348,7 @@ def test_deferred_fallback_equals_inline_fallback(device, bed):
 
 
 def test_contact_stage_launch_options_validated(device):
-    """Bad launch options of the compacted stage stop at once with the option named (interfaces.md, bad input),
+    """Bad launch options of the compacted stage stop at once with the option named (README, "Bad input and failures"),
     from the constructor and from ``set_narrowphase_settings``, and leave the solver's options as they were; valid
     ones are kept, ``"keep"`` keeps the register cap and None clears it. The default, ``"auto"``, is the measured
     cap ``ACTIVE_MAX_REGISTERS`` for one exponent class with float32 solves and None otherwise."""

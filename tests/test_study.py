@@ -43,7 +43,7 @@ def _write_study(tmp: Path, body: str, base: dict | None = None) -> Path:
 
 
 def test_jin2025_expands_to_the_papers_24_cases():
-    """The shipped study file against the paper's case list (paper-case.md: A in {1/3, 1/2, 1, 2, 3} at B = 2,
+    """The shipped study file against the paper's case list (Jin, Ye & Sun 2025: A in {1/3, 1/2, 1, 2, 3} at B = 2,
     B in {2, 3, 4, 5} at A = 1, theta in {0, 45, 90, 135} at A3-B2, each short and tall): exactly those 24 cases,
     A1-B2 once although two series name it, 3 seeds each, every config valid; the tall and short columns differ in
     column.height as the paper's (0.06 and 0.18 m)."""
@@ -85,7 +85,7 @@ def test_jin2025_expands_to_the_papers_24_cases():
 def test_bad_study_is_rejected_before_anything_is_written(tmp_path, capsys, body, needle):
     """Every malformed study (duplicate seeds, unknown key, an invalid value in one case, a misspelt config key,
     a template field no entry fills, one name for two cases) exits 2 with a message naming the case or key, and
-    the study directory is not created (interfaces.md: bad input loses nothing and writes nothing)."""
+    the study directory is not created (README, "Bad input and failures": nothing is written)."""
     p = _write_study(tmp_path, body)
     with pytest.raises(StudyError, match=needle.replace("(", r"\(").replace(")", r"\)")):
         load_study(p, tmp_path / "out")

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """HDF5 files of a run: ``result.h5`` (:class:`ResultWriter`), ``checkpoint.h5`` and ``prepared.h5``.
 
-Layout of ``result.h5`` (the user-facing contract, ``interfaces.md``):
+Layout of ``result.h5`` (the user-facing contract, ``docs/hdf5.md``):
 
 - ``/particles/semi_axes`` (N, 3) [m], ``exponents`` (N, 2), ``mass`` (N,) [kg], ``inertia`` (N, 3) [kg m^2];
 - ``/frames/time`` (T,) float64 [s], ``position`` (T, N, 3), ``quaternion`` (T, N, 4) (x, y, z, w),
@@ -35,7 +35,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-#: Time-series names every ``result.h5`` has (``interfaces.md``).
+#: Time-series names every ``result.h5`` has (``docs/hdf5.md``).
 REQUIRED_SERIES: tuple[str, ...] = (
     "time",
     "potential_energy",
