@@ -149,6 +149,10 @@ class _Cli:
             env=_env(),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
+            # the default SIGINT disposition, as a terminal's foreground job has: a pytest started in the
+            # background (``&`` in a non-interactive shell) passes SIGINT on ignored, and Python then never
+            # installs its KeyboardInterrupt handler, so the interrupt these tests send would be lost
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
         )
         self._err: list[bytes] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
