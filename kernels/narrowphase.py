@@ -13,42 +13,26 @@ For a pair (A, B):
   indeterminacy of face-face contacts of blocky particles).
 * curvature radii ``1/|K|`` of each surface at its own point (the contact law clamps and combines them).
 
+The narrow phase is three algorithms, a module each:
+
+* ``deepest_point.py``: the deepest-point solve, Newton's method on A's surface from the pair's warm start or the
+  centre-line point, with a homotopy fallback from the volume-equivalent spheres;
+* ``common_normal.py``: the optional refinement of a touching pair to the common normal
+  (``NarrowphaseSettings.common_normal``, ``Solver(contact_geometry="common_normal")``), an energy-conserving
+  contact geometry;
+* this module: the assembly of a pair's geometry from them (:func:`make_pair_geometry`): the bounding-sphere and
+  box filters, the separating-axis cull of pairs that stay apart, both solves (B's skipped where A's deepest point
+  lies outside B), the normal, overlap and curvature radii above, the warm starts and flags, and the narrow-phase
+  kernel that stores them (the solver's contact stage, ``contact_step.py``, calls the same device functions).
+
 A solve that has not converged after the fallback is flagged and counted as a failure only if its result is a
 contact (its forces are applied); for a separated pair it is simply continued from its warm start next step.
-
-Common normal (``NarrowphaseSettings.common_normal``, ``Solver(contact_geometry="common_normal")``, off by
-default): the deepest-point overlap is not a potential of the force it drives (its gradient differs from the
-normal and from the lever arms by O(delta / size)), so a frictionless, undamped collision of blocky bodies does
-net work (``tests/test_blocky.py``). The option refines each touching pair to a stationary direction of the
-separation ``o(n) = h_A(n) + h_B(-n) - n . (x_B - x_A)`` (h: support functions), starting from A's support point
-in the deepest points' normal and going only downhill in o: the overlap is ``o(n)``, the points are the support
-points of A in ``n`` and of B in ``-n`` (their normals are exactly +-n), and where converged ``p_A - p_B = o n``.
-By the envelope theorem the gradients of o with respect to the relative position and rotations are then the
-normal and the lever arms to those points, so with a contact radius fixed per contact
-(``Material.curvature_radius_update = "onset"``) the Hertz force is a potential force. Refinements that stop
-short of their tolerance (common for blocky bodies with large face-to-face overlaps) keep their last iterate,
-are flagged (``FLAG_CN_UNCONVERGED``) and counted (``STAT_CN_UNCONVERGED``).
-
-Each constrained minimisation is solved by Newton's method on the surface of A itself: the surface is a level set
-of a degree-one homogeneous gauge, so ``y -> y / N_A(y)`` (A's body frame) is an exact retraction onto it. A step
-solves the 2x2 tangent-plane system of the Lagrangian Hessian ``P (Hess f + lambda H_A) P`` with
-``lambda = -grad f . g_A / |g_A|^2`` (this is the 4x4 KKT Newton step in (point, multiplier), reduced to the
-tangent plane), regularised to be positive definite, capped to a trust radius and globalised by an Armijo
-backtracking line search on the objective ``f = N_B`` itself. Converged when the sine of the angle between the
-two gradients is below ``tol``.
-
-Start: the better (lower ``N_B``) of the pair's stored solution (warm start, in A's body frame, carried across
-pair-list rebuilds) and the centre-line point. Fallback, for new contacts whose first solve fails and for failed
-warm starts: a homotopy that morphs both bodies from their volume-equivalent spheres (solved in closed form) to
-their real shapes in ``stages`` steps, Newton at each. A pair that still fails is flagged, counted, and uses its
-best iterate; outputs are never NaN (a non-finite iterate is replaced by the centre-line point).
 
 Precision: the solve runs in float32 (default) or float64 (``make_narrowphase_kernel(..., precision=...)``), from
 one source (``superquadric.py`` explains how). The kernel's arrays are float32 either way: in float64 the inputs
 of a pair (positions, unit quaternions, renormalised in float64, semi-axes, exponents, equivalent radii, warm
 starts) are widened once after the float32 bounding-sphere and box tests, and the outputs rounded once at the
-end. The settings (``tol``, ``tol_stall``) are the same for both; only the allowances for the round-off of the
-objective (``_RESOLUTION``, about 8 ulp of ``f``) follow the precision.
+end.
 
 (No ``from __future__ import annotations``: see ``superquadric.py``.)
 """
@@ -57,7 +41,9 @@ from dataclasses import dataclass
 
 import warp as wp
 from sqwarp.kernels.broadphase import obb_overlap
-from sqwarp.kernels.superquadric import Types, precision_types, shape_funcs
+from sqwarp.kernels.common_normal import make_common_normal
+from sqwarp.kernels.deepest_point import helpers, make_deepest
+from sqwarp.kernels.superquadric import precision_types, shape_funcs
 
 STATUS_NONE = 0
 STATUS_CONTACT = 1
@@ -121,16 +107,6 @@ class NarrowphaseSettings:
     1e-3 of this fraction of it."""
 
 
-# Round-off allowance of one evaluation of the objective f = N_B, relative to |f| (about 8 ulp): the Armijo test
-# accepts steps within it, and the stall tests treat decreases below it as no decrease.
-_RESOLUTION = {"float32": 1.0e-6, "float64": 2.0e-15}
-# Resolution of the witness points' offset relative to the pair's size: the floor of the common-normal
-# refinement's convergence test. In float32 the offset is noise at about 1e-5 (measured on blocky pairs): the
-# normal, the gradient direction at A's point, is resolved to ~1e-7 rad, and B's support point moves by that
-# times B's radius of curvature, up to ~100 sizes on the nearly flat faces of a blocky body.
-_POINT_RESOLUTION = {"float32": 1.0e-5, "float64": 1.0e-13}
-
-
 @wp.func
 def oct_encode(v: wp.vec3) -> wp.vec2:
     """Direction of ``v`` (any length, nonzero) as two float32 coordinates: the octahedral map, ``v / |v|_1``
@@ -175,382 +151,6 @@ def oct_decode(e: wp.vec2) -> wp.vec3:
     return wp.vec3(x, y, z)
 
 
-@dataclass(frozen=True)
-class _Helpers:
-    tangent_basis: object
-    finite3: object
-    lerp_shape: object
-
-
-_HELPERS: dict[str, _Helpers] = {}
-
-
-def _helpers(T: Types) -> _Helpers:
-    """Small device functions of one precision (cached)."""
-    if T.name in _HELPERS:
-        return _HELPERS[T.name]
-    scalar, vec2, vec3 = T.scalar, T.vec2, T.vec3
-
-    @wp.func
-    def _tangent_basis(nu: vec3):
-        e = vec3(scalar(0.0), scalar(0.0), scalar(1.0))
-        if wp.abs(nu[2]) > scalar(0.8):
-            e = vec3(scalar(1.0), scalar(0.0), scalar(0.0))
-        t1 = wp.normalize(wp.cross(nu, e))
-        t2 = wp.cross(nu, t1)
-        return t1, t2
-
-    @wp.func
-    def _finite3(v: vec3) -> int:
-        s = v[0] + v[1] + v[2]
-        if wp.isfinite(s):
-            return 1
-        return 0
-
-    @wp.func
-    def _lerp_shape(abc: vec3, mn: vec2, r: scalar, s: scalar):
-        two = vec2(scalar(2.0), scalar(2.0))
-        return vec3(r, r, r) + (abc - vec3(r, r, r)) * s, two + (mn - two) * s
-
-    h = _Helpers(_tangent_basis, _finite3, _lerp_shape)
-    _HELPERS[T.name] = h
-    return h
-
-
-def _make_solver(fa, fb):
-    """Newton-on-the-surface solver for one pair of function sets (A's and B's exponent classes, one precision)."""
-    T = fa.types
-    scalar, vec3, vec2, mat33 = T.scalar, T.vec3, T.vec2, T.mat33
-    h = _helpers(T)
-    _tangent_basis, _finite3 = h.tangent_basis, h.finite3
-    RES = _RESOLUTION[T.name]
-
-    @wp.func
-    def solve(
-        y0: vec3,
-        abcA: vec3,
-        mnA: vec2,
-        abcB: vec3,
-        mnB: vec2,
-        M: mat33,
-        t: vec3,
-        max_iter: int,
-        tol: scalar,
-        tol_stall: scalar,
-    ):
-        """Minimise f(y) = N_B(M y + t) over N_A(y) = 1 (A's body frame). Returns (y, converged, iterations,
-        f(y))."""
-        Mt = wp.transpose(M)
-        y = y0 / fa.gauge(y0, abcA, mnA)
-        fy = fb.gauge(M * y + t, abcB, mnB)
-        amin = wp.min(abcA[0], wp.min(abcA[1], abcA[2]))
-        trust = scalar(0.5) * amin
-        conv = int(0)
-        it = int(0)
-        done = int(0)
-        flat = int(0)
-        while done == 0:
-            NA, gA, HA = fa.gauge_hess(y, abcA, mnA)
-            NB, gB, HB = fb.gauge_hess(M * y + t, abcB, mnB)
-            gf = Mt * gB
-            gA2 = wp.dot(gA, gA)
-            nu = gA / wp.sqrt(gA2)
-            t1, t2 = _tangent_basis(nu)
-            r1 = wp.dot(t1, gf)
-            r2 = wp.dot(t2, gf)
-            rn = wp.sqrt(r1 * r1 + r2 * r2)
-            gfn = wp.length(gf)
-            if rn <= tol * gfn and wp.dot(gf, gA) < scalar(0.0):
-                conv = 1
-                done = 1
-            elif it >= max_iter:
-                done = 1
-            else:
-                lam = -wp.dot(gf, gA) / gA2
-                L = Mt * HB * M + HA * lam
-                h11 = wp.dot(t1, L * t1)
-                h12 = wp.dot(t1, L * t2)
-                h22 = wp.dot(t2, L * t2)
-                # smallest eigenvalue of the 2x2 tangent Hessian; shift it to a positive floor so the step is a
-                # descent direction (Levenberg-style), also where the problem is locally non-convex
-                tr = h11 + h22
-                det = h11 * h22 - h12 * h12
-                disc = wp.sqrt(wp.max(scalar(0.25) * tr * tr - det, scalar(0.0)))
-                lmin = scalar(0.5) * tr - disc
-                floor = scalar(1.0e-3) * (wp.abs(h11) + wp.abs(h22)) + scalar(1.0e-6) * gfn / amin
-                mu = scalar(0.0)
-                if lmin < floor:
-                    mu = floor - lmin
-                a11 = h11 + mu
-                a22 = h22 + mu
-                dd = a11 * a22 - h12 * h12
-                s1 = -(a22 * r1 - h12 * r2) / dd
-                s2 = -(a11 * r2 - h12 * r1) / dd
-                sn = wp.sqrt(s1 * s1 + s2 * s2)
-                if sn > trust:
-                    s1 = s1 * trust / sn
-                    s2 = s2 * trust / sn
-                slope = r1 * s1 + r2 * s2
-                alpha = scalar(1.0)
-                accepted = int(0)
-                k = int(0)
-                yt = y
-                ft = fy
-                # Armijo backtracking on f itself; the RES |f| allowance (about 8 eps |f|) absorbs round-off noise
-                # in f near the optimum, where the predicted decrease falls below the resolution of f
-                while k < 12 and accepted == 0:
-                    yt = y + (t1 * s1 + t2 * s2) * alpha
-                    yt = yt / fa.gauge(yt, abcA, mnA)
-                    ft = fb.gauge(M * yt + t, abcB, mnB)
-                    if ft <= fy + scalar(1.0e-4) * alpha * slope + wp.static(scalar(RES)) * wp.abs(fy):
-                        accepted = 1
-                    else:
-                        alpha = alpha * scalar(0.5)
-                    k = k + 1
-                if accepted == 1 and _finite3(yt) == 1:
-                    # stagnation at the resolution of f on a flat objective (face-face contacts of blocky bodies):
-                    # two accepted steps in a row that change f by less than RES |f| with the gradients within
-                    # 0.6 degrees of alignment are as converged as the precision allows
-                    if fy - ft <= wp.static(scalar(RES)) * wp.abs(fy) and rn <= scalar(1.0e-2) * gfn:
-                        flat = flat + 1
-                    else:
-                        flat = 0
-                    y = yt
-                    fy = ft
-                    it = it + 1
-                    if flat >= 2 and wp.dot(gf, gA) < scalar(0.0):
-                        conv = 1
-                        done = 1
-                else:
-                    # no decrease found: accept a nearly stationary point, or one where the quadratic model's
-                    # whole predicted decrease (-slope/2 for the Newton step) is below the resolution of f
-                    # (RES |f|): no better point is distinguishable (flat faces of blocky bodies)
-                    if wp.dot(gf, gA) < scalar(0.0):
-                        if rn <= tol_stall * gfn or scalar(0.5) * wp.abs(slope) <= wp.static(scalar(RES)) * wp.abs(fy):
-                            conv = 1
-                    done = 1
-        return y, conv, it, fy
-
-    return solve
-
-
-def _make_deepest(spec, general, settings: NarrowphaseSettings, fallback: bool = True):
-    """Device function ``deepest``: the direct solve from the better start, then (with ``fallback``) the homotopy
-    where it failed. Without ``fallback`` a failed direct solve is returned as such (``converged`` 0, ``fallback``
-    0): the caller defers the pair to a pass that runs it with the fallback (``make_pair_stages``)."""
-    T = spec.types
-    scalar, vec3, vec2, mat33 = T.scalar, T.vec3, T.vec2, T.mat33
-    h = _helpers(T)
-    _finite3, _lerp_shape = h.finite3, h.lerp_shape
-    solve_spec = _make_solver(spec, spec)
-    solve_gen = _make_solver(general, general) if fallback else None
-    FALLBACK = bool(fallback)
-    MAX_IT = int(settings.max_iter)
-    STAGES = int(settings.stages)
-    STAGE_IT = int(settings.stage_iter)
-    TOL = float(settings.tol)
-    TOL_STALL = float(settings.tol_stall)
-
-    @wp.func
-    def deepest(
-        yw: vec3,
-        wflag: int,
-        abcA: vec3,
-        mnA: vec2,
-        rA: scalar,
-        abcB: vec3,
-        mnB: vec2,
-        rB: scalar,
-        M: mat33,
-        t: vec3,
-    ):
-        """Deepest point of A in B in A's body frame. Returns (y, converged, iterations, N_B(y), fallback)."""
-        c = -(wp.transpose(M) * t)  # B's centre in A's body frame
-        if wp.length(c) < scalar(1.0e-6) * rA:
-            # coincident centres: any direction (the pair is flagged if it fails)
-            c = vec3(scalar(0.0), scalar(0.0), rA)
-        y0 = c / spec.gauge(c, abcA, mnA)
-        if wflag != 0:
-            # warm start if it is deeper than the centre-line point (MFiX keeps the better of the two guesses)
-            yw1 = yw / spec.gauge(yw, abcA, mnA)
-            if spec.gauge(M * yw1 + t, abcB, mnB) < spec.gauge(M * y0 + t, abcB, mnB):
-                y0 = yw1
-        y, conv, it, fy = solve_spec(
-            y0, abcA, mnA, abcB, mnB, M, t, MAX_IT, wp.static(scalar(TOL)), wp.static(scalar(TOL_STALL))
-        )
-        fb = int(0)
-        if wp.static(FALLBACK):
-            if conv == 0:
-                # homotopy from the volume-equivalent spheres, whose deepest point is on the centre line
-                fb = 1
-                yh = wp.normalize(c) * rA
-                k = int(0)
-                while k < STAGES:  # a dynamic loop: unrolling would inline the solver once per stage
-                    # the stage count as a codegen constant: in Warp 1.19, float64(<int closure constant>) inside this
-                    # loop retyped the constant, and the comparison with STAGES - 1 below failed to compile
-                    s = scalar(k + 1) / wp.static(scalar(STAGES))
-                    abcA_k, mnA_k = _lerp_shape(abcA, mnA, rA, s)
-                    abcB_k, mnB_k = _lerp_shape(abcB, mnB, rB, s)
-                    nit = STAGE_IT
-                    if k == STAGES - 1:
-                        nit = MAX_IT
-                    tol_k = wp.static(scalar(TOL))
-                    yh, ck, itk, fk = solve_gen(
-                        yh, abcA_k, mnA_k, abcB_k, mnB_k, M, t, nit, tol_k, wp.static(scalar(TOL_STALL))
-                    )
-                    it = it + itk
-                    conv = ck
-                    k = k + 1
-                fyh = general.gauge(M * yh + t, abcB, mnB)
-                if conv == 1 or fyh < fy:
-                    y = yh
-                    fy = fyh
-        if _finite3(y) == 0 or not wp.isfinite(fy):
-            y = y0
-            fy = spec.gauge(M * y + t, abcB, mnB)
-            conv = 0
-        return y, conv, it, fy, fb
-
-    return deepest
-
-
-def _make_common_normal(spec, settings: NarrowphaseSettings):
-    """Newton refinement of a touching pair's contact geometry to the common normal (module docstring)."""
-    T = spec.types
-    scalar, vec3, vec2, mat33 = T.scalar, T.vec3, T.vec2, T.mat33
-    h = _helpers(T)
-    _tangent_basis, _finite3 = h.tangent_basis, h.finite3
-    MAX_IT = int(settings.common_normal_iter)
-    TOL = float(settings.common_normal_tol)
-    FLOOR = _POINT_RESOLUTION[T.name]
-    RES = _RESOLUTION[T.name]
-
-    @wp.func
-    def _witness(ya: vec3, abcA: vec3, mnA: vec2, abcB: vec3, mnB: vec2, RA: mat33, RB: mat33, D: vec3):
-        """For a point ``ya`` of A's surface (A's body frame): A's outward unit normal there (body ``nuA`` and
-        world ``n``), B's support point ``zb`` in direction ``-n`` (B's body frame) and ``r = p_A - p_B`` (world,
-        relative to A's centre: no large coordinates)."""
-        NA, gA = spec.gauge_grad(ya, abcA, mnA)
-        nuA = wp.normalize(gA)
-        n = RA * nuA
-        zb = spec.support(-(wp.transpose(RB) * n), abcB, mnB)
-        r = RA * ya - (D + RB * zb)
-        return nuA, n, zb, r
-
-    @wp.func
-    def common_normal(
-        ya0: vec3, abcA: vec3, mnA: vec2, abcB: vec3, mnB: vec2, rA: scalar, rB: scalar, RA: mat33, RB: mat33, D: vec3
-    ):
-        """Point ``ya`` of A's surface (A's body frame) whose outward normal ``n`` is anti-parallel to B's at B's
-        support point ``zb`` in direction ``-n`` and parallel to ``p_A - p_B``: a stationary direction of the
-        separation ``o(n) = h_A(n) + h_B(-n) - n . d`` (whose gradient on the sphere is the tangential offset
-        ``r_t`` of ``p_A - p_B``), from the deepest point ``ya0``. Newton on A's surface in A's tangent plane: a
-        step ``s`` moves ``p_A`` by ``s``, turns ``n`` by ``S_A s`` (A's shape operator) and so moves ``p_B`` by
-        ``-C_B^-1 S_A s`` (``C_B``: B's shape operator), so ``r_t`` changes by ``(I + C_B^-1 S_A - delta S_A) s``;
-        the step solves that system multiplied through by ``C_B`` (no inverse of a flat face's vanishing
-        curvature), within a trust radius, with backtracking on ``|r_t|``. Converged when ``|r_t|`` is below
-        ``tol delta`` plus the precision's floor, or when the overlap is: the first-order change of o that the
-        step predicts, ``r_t . S_A s``, is below ``1e-3 tol delta`` (contacts of two nearly flat faces, where the
-        witness points are ill-determined, the overlap and normal are not). Returns ``(ya, zb, n, r, converged)``."""
-        ya = ya0
-        nuA, n, zb, r = _witness(ya, abcA, mnA, abcB, mnB, RA, RB, D)
-        amin = wp.min(abcA[0], wp.min(abcA[1], abcA[2]))
-        trust = scalar(0.25) * amin
-        floor = wp.static(scalar(FLOOR)) * (rA + rB)
-        conv = int(0)
-        it = int(0)
-        done = int(0)
-        while done == 0:
-            t1, t2 = _tangent_basis(nuA)
-            u1 = RA * t1
-            u2 = RA * t2
-            r1 = wp.dot(r, u1)
-            r2 = wp.dot(r, u2)
-            rt = wp.sqrt(r1 * r1 + r2 * r2)
-            delta = wp.dot(r, n)
-            if rt <= wp.static(scalar(TOL)) * wp.abs(delta) + floor:
-                conv = 1
-                done = 1
-            elif it >= MAX_IT:
-                done = 1
-            else:
-                NA, gA, HA = spec.gauge_hess(ya, abcA, mnA)
-                NB, gB, HB = spec.gauge_hess(zb, abcB, mnB)
-                iA = scalar(1.0) / wp.length(gA)
-                iB = scalar(1.0) / wp.length(gB)
-                v1 = wp.transpose(RB) * u1
-                v2 = wp.transpose(RB) * u2
-                # shape operators in the tangent basis (u1, u2) of the common tangent plane [1/m]
-                a11 = wp.dot(t1, HA * t1) * iA
-                a12 = wp.dot(t1, HA * t2) * iA
-                a22 = wp.dot(t2, HA * t2) * iA
-                b11 = wp.dot(v1, HB * v1) * iB
-                b12 = wp.dot(v1, HB * v2) * iB
-                b22 = wp.dot(v2, HB * v2) * iB
-                # J = C_B + S_A - delta C_B S_A, rhs = -C_B r_t
-                j11 = b11 + a11 - delta * (b11 * a11 + b12 * a12)
-                j12 = b12 + a12 - delta * (b11 * a12 + b12 * a22)
-                j21 = b12 + a12 - delta * (b12 * a11 + b22 * a12)
-                j22 = b22 + a22 - delta * (b12 * a12 + b22 * a22)
-                c1 = -(b11 * r1 + b12 * r2)
-                c2 = -(b12 * r1 + b22 * r2)
-                det = j11 * j22 - j12 * j21
-                scale = wp.abs(j11) + wp.abs(j12) + wp.abs(j21) + wp.abs(j22)
-                if wp.abs(det) <= scalar(1.0e-12) * scale * scale or not wp.isfinite(det):
-                    done = 1  # both surfaces flat here: the witness points are indeterminate
-                else:
-                    s1 = (j22 * c1 - j12 * c2) / det
-                    s2 = (j11 * c2 - j21 * c1) / det
-                    # first-order change of o along the step (its gradient r_t times the normal's turn S_A s)
-                    do = r1 * (a11 * s1 + a12 * s2) + r2 * (a12 * s1 + a22 * s2)
-                    if wp.abs(do) <= wp.static(scalar(1.0e-3 * TOL)) * wp.abs(delta):
-                        conv = 1
-                        done = 1
-                    if do > scalar(0.0):
-                        # towards a saddle of o (deep overlaps of blocky bodies): go the other way, downhill
-                        s1 = -s1
-                        s2 = -s2
-                        do = -do
-                    sn = wp.sqrt(s1 * s1 + s2 * s2)
-                    if sn > trust:
-                        s1 = s1 * trust / sn
-                        s2 = s2 * trust / sn
-                        do = do * trust / sn
-                    # round-off of o, a small difference of terms of the bodies' size
-                    ores = wp.static(scalar(8.0 * RES)) * (wp.length(RA * ya) + wp.length(D) + wp.length(zb))
-                    alpha = scalar(1.0)
-                    k = int(0)
-                    accepted = int(0)
-                    while k < 8 and accepted == 0 and done == 0:
-                        yt = ya + (t1 * s1 + t2 * s2) * alpha
-                        yt = yt / spec.gauge(yt, abcA, mnA)
-                        nut, nt, zbt, rtv = _witness(yt, abcA, mnA, abcB, mnB, RA, RB, D)
-                        tr_ = rtv - nt * wp.dot(rtv, nt)
-                        # Armijo on o itself (the search never raises the overlap above its start), and the offset
-                        # must shrink: a stationary point is sought, not the minimum along a flat face
-                        ot = wp.dot(rtv, nt)
-                        if (
-                            _finite3(rtv) == 1
-                            and ot <= delta + scalar(1.0e-4) * alpha * do + ores
-                            and wp.length(tr_) < rt
-                        ):
-                            accepted = 1
-                            ya = yt
-                            nuA = nut
-                            n = nt
-                            zb = zbt
-                            r = rtv
-                        else:
-                            alpha = alpha * scalar(0.5)
-                        k = k + 1
-                    if accepted == 0:
-                        done = 1
-                    it = it + 1
-        return ya, zb, n, r, conv
-
-    return common_normal
-
-
 _STAGES: dict = {}
 _GEOMETRY: dict = {}
 _KERNELS: dict = {}
@@ -586,11 +186,11 @@ def make_pair_geometry(
     T = precision_types(precision)
     spec = shape_funcs(exponents, precision)
     general = shape_funcs(None, precision)
-    deepest = _make_deepest(spec, general, settings)
+    deepest = make_deepest(spec, general, settings)
     COMMON = bool(settings.common_normal)
     CULL = bool(settings.separating_axis_cull)
-    common_normal = _make_common_normal(spec, settings) if COMMON else None
-    _finite3 = _helpers(T).finite3
+    common_normal = make_common_normal(spec, settings) if COMMON else None
+    _finite3 = helpers(T).finite3
     scalar, vec2, vec3, quat = T.scalar, T.vec2, T.vec3, T.quat
     WIDE = precision != "float32"
 
@@ -803,7 +403,7 @@ def make_pair_geometry(
         return solve
 
     solve = _make_solve(deepest, False)
-    solve_direct = _make_solve(_make_deepest(spec, general, settings, fallback=False), True)
+    solve_direct = _make_solve(make_deepest(spec, general, settings, fallback=False), True)
 
     @wp.func
     def pair_geometry(
