@@ -165,3 +165,59 @@ def make_common_normal(spec, settings):
         return ya, zb, n, r, conv
 
     return common_normal
+
+
+def make_common_normal_geometry(spec, settings):
+    """Device function ``refine(n, pa, pb, delta, gA, HA, gB, HB, XA, D, sA, sB, eA, eB, rA, rB, RA, RB)``: a
+    touching pair's deepest-point geometry (normal ``n``, world points ``pa``/``pb``, overlap ``delta``, the gauges'
+    gradients and Hessians at the points in the body frames) replaced by its common-normal geometry
+    (:func:`make_common_normal`), from the pair's data (A's centre ``XA``, ``D = XB - XA``, semi-axes, exponents,
+    equivalent radii, rotations; the solve's precision). Returns the same eight quantities and whether the
+    refinement converged; where it gives no usable result (no overlap along its normal, or non-finite) the
+    deepest-point geometry is returned as it was."""
+    T = spec.types
+    scalar, vec2, vec3, mat33 = T.scalar, T.vec2, T.vec3, T.mat33
+    _finite3 = helpers(T).finite3
+    common_normal = make_common_normal(spec, settings)
+
+    @wp.func
+    def refine(
+        n: vec3,
+        pa: vec3,
+        pb: vec3,
+        delta: scalar,
+        gA: vec3,
+        HA: mat33,
+        gB: vec3,
+        HB: mat33,
+        XA: vec3,
+        D: vec3,
+        sA: vec3,
+        sB: vec3,
+        eA: vec2,
+        eB: vec2,
+        rA: scalar,
+        rB: scalar,
+        RA: mat33,
+        RB: mat33,
+    ):
+        # start at A's support point in the deepest points' normal: the search then starts at the separation o(n)
+        # along that normal and only goes downhill from it
+        ys = spec.support(wp.transpose(RA) * n, sA, eA)
+        yc, zc, nc, rc, cc = common_normal(ys, sA, eA, sB, eB, rA, rB, RA, RB, D)
+        dc = wp.dot(rc, nc)
+        if dc > scalar(0.0) and _finite3(rc) == 1:
+            # the common-normal geometry: p_A - p_B = delta n (to the tolerance), so the midpoint force's line of
+            # action passes through both witness points. An unconverged refinement's last iterate is kept too: its
+            # separation is no larger than along the deepest points' normal (the line search only accepts
+            # decreases of o and of the offset), and switching geometries between steps would make delta jump.
+            n = nc
+            pa = XA + RA * yc
+            pb = pa - rc
+            delta = dc
+            # the curvature radii at the new points
+            NA, gA, HA = spec.gauge_hess(yc, sA, eA)
+            NB, gB, HB = spec.gauge_hess(zc, sB, eB)
+        return n, pa, pb, delta, gA, HA, gB, HB, cc
+
+    return refine

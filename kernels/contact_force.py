@@ -37,6 +37,7 @@ Contact radius: each body's curvature radius ``1/|K_mean|`` at its own contact p
 from __future__ import annotations
 
 import warp as wp
+from sqwarp.kernels.bundles import PairContacts, Pairs, Particles, ParticleState, bundle
 from sqwarp.kernels.integrate import deterministic_options
 from sqwarp.kernels.narrowphase import STATUS_CONTACT
 
@@ -180,47 +181,42 @@ def pair_contact_force(
     delta: float,
     c: wp.vec3,
     rr: wp.vec2,
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    w: wp.array(dtype=wp.vec3),
-    mass: wp.array(dtype=float),
-    equivalent_radius: wp.array(dtype=float),
+    particles: Particles,
+    state: ParticleState,
     law: ContactLaw,
     dt: float,
     xi_old: wp.vec3,
     es_old: float,
     rs_old: float,
-    f: wp.array(dtype=wp.vec3),
-    torque: wp.array(dtype=wp.vec3),
-    dissipated: wp.array(dtype=wp.float64),
 ):
     """Contact law of one touching pair (i, j): normal ``n`` from i to j, overlap ``delta`` [m] > 0, contact point
     ``c`` [m] (world), curvature radii ``rr`` of i and j [m] (unclamped), tangential history ``xi_old`` [m], its
     energy ``es_old`` [J] and the stored contact radius ``rs_old`` [m] (0 for a new contact; see
     :func:`contact_radius`). Adds the forces and torques on both bodies and the dissipated energy (half to each)
-    with atomics. Returns (F_n [N], xi_new [m], es_new [J], elastic energy [J]: Hertz 2/5 F_e delta plus es_new,
-    R* used [m])."""
-    ra = c - x[i]
-    rb = c - x[j]
-    vrel = (v[j] + wp.cross(w[j], rb)) - (v[i] + wp.cross(w[i], ra))
+    to ``state``'s accumulators with atomics. Returns (F_n [N], xi_new [m], es_new [J], elastic energy [J]: Hertz
+    2/5 F_e delta plus es_new, R* used [m])."""
+    ra = c - state.x[i]
+    rb = c - state.x[j]
+    vrel = (state.v[j] + wp.cross(state.w[j], rb)) - (state.v[i] + wp.cross(state.w[i], ra))
     vn = wp.dot(vrel, n)
     vt = vrel - n * vn
-    r_star = contact_radius(pair_radius(rr[0], equivalent_radius[i], rr[1], equivalent_radius[j], law), rs_old, law)
-    mi = mass[i]
-    mj = mass[j]
+    r_eq = particles.equivalent_radius
+    r_star = contact_radius(pair_radius(rr[0], r_eq[i], rr[1], r_eq[j], law), rs_old, law)
+    mi = particles.mass[i]
+    mj = particles.mass[j]
     m_star = mi * mj / (mi + mj)
     fn, ft, xi, es, diss, el = hertz_mindlin(delta, vn, vt, n, xi_old, es_old, r_star, m_star, dt, law)
     fb = n * fn + ft  # force on B
-    wp.atomic_add(f, j, fb)
-    wp.atomic_sub(f, i, fb)
+    wp.atomic_add(state.f, j, fb)
+    wp.atomic_sub(state.f, i, fb)
     # rolling resistance on the relative rotation (reduced moment of inertia ~ m* r_v^2 sets the step limit)
-    ri = equivalent_radius[i]
-    mr, dr = rolling_torque(w[j] - w[i], fn, r_star, 0.4 * m_star * ri * ri, dt, law)
-    wp.atomic_add(torque, j, wp.cross(rb, fb) + mr)
-    wp.atomic_sub(torque, i, wp.cross(ra, fb) + mr)
+    ri = r_eq[i]
+    mr, dr = rolling_torque(state.w[j] - state.w[i], fn, r_star, 0.4 * m_star * ri * ri, dt, law)
+    wp.atomic_add(state.t, j, wp.cross(rb, fb) + mr)
+    wp.atomic_sub(state.t, i, wp.cross(ra, fb) + mr)
     half = wp.float64(0.5) * wp.float64(diss + dr)
-    wp.atomic_add(dissipated, i, half)
-    wp.atomic_add(dissipated, j, half)
+    wp.atomic_add(state.dissipated, i, half)
+    wp.atomic_add(state.dissipated, j, half)
     return fn, xi, es, el, r_star
 
 
@@ -232,133 +228,83 @@ def slot_contact_law(
     delta: float,
     c: wp.vec3,
     rr: wp.vec2,
-    pair_i: wp.array(dtype=wp.int32),
-    pair_j: wp.array(dtype=wp.int32),
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    w: wp.array(dtype=wp.vec3),
-    mass: wp.array(dtype=float),
-    equivalent_radius: wp.array(dtype=float),
+    pairs: Pairs,
+    particles: Particles,
+    state: ParticleState,
+    contacts: PairContacts,
     law: ContactLaw,
     dt: float,
-    hist_xi: wp.array(dtype=wp.vec3),
-    hist_es: wp.array(dtype=float),
-    hist_rs: wp.array(dtype=float),
-    f: wp.array(dtype=wp.vec3),
-    torque: wp.array(dtype=wp.vec3),
-    dissipated: wp.array(dtype=wp.float64),
-    normal_force: wp.array(dtype=float),
-    elastic: wp.array(dtype=float),
 ):
     """The contact-law stage of pair-list slot ``p`` given its geometry (shared by the two-kernel path and the
     fused kernel): a touching pair (``status`` 1) gets :func:`pair_contact_force` and stores its new tangential
-    history, contact radius, normal force and elastic energy; any other slot has them cleared."""
+    history, contact radius, normal force and elastic energy in ``contacts``; any other slot has them
+    cleared."""
     # hist_rs is read and written only where R* is kept from the onset (a uniform branch: the default rule
     # costs no memory traffic for it)
     if status != STATUS_CONTACT:
-        hist_xi[p] = wp.vec3(0.0)
-        hist_es[p] = 0.0
+        contacts.hist_xi[p] = wp.vec3(0.0)
+        contacts.hist_es[p] = 0.0
         if law.radius_at_onset != 0:
-            hist_rs[p] = 0.0
-        normal_force[p] = 0.0
-        elastic[p] = 0.0
+            contacts.hist_rs[p] = 0.0
+        contacts.normal_force[p] = 0.0
+        contacts.elastic[p] = 0.0
         return
     rs_old = float(0.0)
     if law.radius_at_onset != 0:
-        rs_old = hist_rs[p]
+        rs_old = contacts.hist_rs[p]
     fn, xi, es, el, rs = pair_contact_force(
-        pair_i[p],
-        pair_j[p],
+        pairs.pair_i[p],
+        pairs.pair_j[p],
         n,
         delta,
         c,
         rr,
-        x,
-        v,
-        w,
-        mass,
-        equivalent_radius,
+        particles,
+        state,
         law,
         dt,
-        hist_xi[p],
-        hist_es[p],
+        contacts.hist_xi[p],
+        contacts.hist_es[p],
         rs_old,
-        f,
-        torque,
-        dissipated,
     )
-    hist_xi[p] = xi
-    hist_es[p] = es
+    contacts.hist_xi[p] = xi
+    contacts.hist_es[p] = es
     if law.radius_at_onset != 0:
-        hist_rs[p] = rs
-    normal_force[p] = fn
-    elastic[p] = el
+        contacts.hist_rs[p] = rs
+    contacts.normal_force[p] = fn
+    contacts.elastic[p] = el
 
 
 _PAIR_FORCE_KERNELS: dict = {}
 
 
 def make_pair_forces_kernel(deterministic: bool = False):
-    """The pair-force kernel of the two-kernel path, in Warp's deterministic mode if asked (cached)."""
+    """The pair-force kernel of the two-kernel path, in Warp's deterministic mode if asked (cached): the contact
+    law of every slot from the geometry the narrow-phase kernel stored in ``contacts``."""
     if deterministic in _PAIR_FORCE_KERNELS:
         return _PAIR_FORCE_KERNELS[deterministic]
 
     @wp.kernel(enable_backward=False, **deterministic_options(deterministic))
     def pair_forces(
-        pair_i: wp.array(dtype=wp.int32),
-        pair_j: wp.array(dtype=wp.int32),
-        pair_count: wp.array(dtype=wp.int32),
-        status: wp.array(dtype=wp.int8),
-        normal: wp.array(dtype=wp.vec3),
-        overlap: wp.array(dtype=float),
-        point_a: wp.array(dtype=wp.vec3),
-        point_b: wp.array(dtype=wp.vec3),
-        radii: wp.array(dtype=wp.vec2),
-        x: wp.array(dtype=wp.vec3),
-        v: wp.array(dtype=wp.vec3),
-        w: wp.array(dtype=wp.vec3),
-        mass: wp.array(dtype=float),
-        equivalent_radius: wp.array(dtype=float),
-        law: ContactLaw,
-        dt: float,
-        hist_xi: wp.array(dtype=wp.vec3),
-        hist_es: wp.array(dtype=float),
-        hist_rs: wp.array(dtype=float),
-        # outputs
-        f: wp.array(dtype=wp.vec3),
-        torque: wp.array(dtype=wp.vec3),
-        dissipated: wp.array(dtype=wp.float64),
-        normal_force: wp.array(dtype=float),
-        elastic: wp.array(dtype=float),
+        pairs: Pairs, particles: Particles, state: ParticleState, contacts: PairContacts, law: ContactLaw, dt: float
     ):
         p = wp.tid()
-        if p >= wp.min(pair_count[0], pair_i.shape[0]):
+        if p >= wp.min(pairs.pair_count[0], pairs.pair_i.shape[0]):
             return
-        c = 0.5 * (point_a[p] + point_b[p])
+        c = 0.5 * (contacts.point_a[p] + contacts.point_b[p])
         slot_contact_law(
             p,
-            int(status[p]),
-            normal[p],
-            overlap[p],
+            int(contacts.status[p]),
+            contacts.normal[p],
+            contacts.overlap[p],
             c,
-            radii[p],
-            pair_i,
-            pair_j,
-            x,
-            v,
-            w,
-            mass,
-            equivalent_radius,
+            contacts.radii[p],
+            pairs,
+            particles,
+            state,
+            contacts,
             law,
             dt,
-            hist_xi,
-            hist_es,
-            hist_rs,
-            f,
-            torque,
-            dissipated,
-            normal_force,
-            elastic,
         )
 
     _PAIR_FORCE_KERNELS[deterministic] = pair_forces
@@ -399,26 +345,12 @@ def launch_pair_forces(model, state, pairs, contacts, law: ContactLaw, dt: float
         make_pair_forces_kernel(deterministic),
         dim=pairs.capacity,
         inputs=[
-            pairs.pair_i,
-            pairs.pair_j,
-            pairs.pair_count,
-            contacts.status,
-            contacts.normal,
-            contacts.overlap,
-            contacts.point_a,
-            contacts.point_b,
-            contacts.radii,
-            state.x,
-            state.v,
-            state.w,
-            model.mass,
-            model.equivalent_radius,
+            bundle(Pairs, pairs),
+            bundle(Particles, model),
+            bundle(ParticleState, state),
+            bundle(PairContacts, contacts),
             law,
             float(dt),
-            contacts.hist_xi,
-            contacts.hist_es,
-            contacts.hist_rs,
         ],
-        outputs=[state.f, state.t, state.dissipated, contacts.normal_force, contacts.elastic],
         device=model.device,
     )

@@ -23,6 +23,7 @@ for the energy ledger) and the persistent warm starts and tangential history.
 """
 
 import warp as wp
+from sqwarp.kernels.bundles import PairContacts, Pairs, Particles, ParticleState, bundle
 from sqwarp.kernels.contact_force import ContactLaw, slot_contact_law
 from sqwarp.kernels.integrate import deterministic_options
 from sqwarp.kernels.narrowphase import (
@@ -41,92 +42,32 @@ _SLOT_STEPS: dict = {}
 
 
 def _make_slot_step(geometry):
-    """Device function ``slot_step(p, <the fused kernel's arguments>) -> int``: the geometry of pair-list slot
-    ``p`` by ``geometry`` (``make_pair_geometry``'s function, or the ``solve`` or ``solve_direct`` half of
-    ``make_pair_stages`` for a slot the prefilter passed), its status and overlap stored, then the contact law;
-    returns 1, or 0 without writing anything where ``solve_direct`` deferred the slot. What the fused kernel does
-    for every slot and the compacted stage's active kernel for each listed one (cached per geometry function)."""
+    """Device function ``slot_step(p, pairs, particles, state, contacts, law, dt) -> int``: the geometry of
+    pair-list slot ``p`` by ``geometry`` (``make_pair_geometry``'s function, or the ``solve`` or ``solve_direct``
+    half of ``make_pair_stages`` for a slot the prefilter passed), its status and overlap stored, then the contact
+    law; returns 1, or 0 without writing anything where ``solve_direct`` deferred the slot. What the fused kernel
+    does for every slot and the compacted stage's active kernel for each listed one (cached per geometry
+    function)."""
     if id(geometry) in _SLOT_STEPS:
         return _SLOT_STEPS[id(geometry)][1]
 
     @wp.func
     def slot_step(
         p: int,
-        pair_i: wp.array(dtype=wp.int32),
-        pair_j: wp.array(dtype=wp.int32),
-        pair_count: wp.array(dtype=wp.int32),
-        x: wp.array(dtype=wp.vec3),
-        q: wp.array(dtype=wp.quat),
-        v: wp.array(dtype=wp.vec3),
-        w: wp.array(dtype=wp.vec3),
-        semi_axes: wp.array(dtype=wp.vec3),
-        exponents_: wp.array(dtype=wp.vec2),
-        bounding_radius: wp.array(dtype=float),
-        equivalent_radius: wp.array(dtype=float),
-        mass: wp.array(dtype=float),
+        pairs: Pairs,
+        particles: Particles,
+        state: ParticleState,
+        contacts: PairContacts,
         law: ContactLaw,
         dt: float,
-        warm_a: wp.array(dtype=wp.vec2),
-        warm_b: wp.array(dtype=wp.vec2),
-        warm_flag: wp.array(dtype=wp.int8),
-        hist_xi: wp.array(dtype=wp.vec3),
-        hist_es: wp.array(dtype=float),
-        hist_rs: wp.array(dtype=float),
-        # outputs
-        status: wp.array(dtype=wp.int8),
-        overlap: wp.array(dtype=float),
-        normal_force: wp.array(dtype=float),
-        elastic: wp.array(dtype=float),
-        f: wp.array(dtype=wp.vec3),
-        torque: wp.array(dtype=wp.vec3),
-        dissipated: wp.array(dtype=wp.float64),
-        stats: wp.array(dtype=wp.int32),
     ):
-        st, n, ov, pa, pb, rr, inf = geometry(
-            p,
-            pair_i,
-            pair_j,
-            x,
-            q,
-            semi_axes,
-            exponents_,
-            bounding_radius,
-            equivalent_radius,
-            warm_a,
-            warm_b,
-            warm_flag,
-            stats,
-        )
+        st, n, ov, pa, pb, rr, inf = geometry(p, pairs, particles, state, contacts)
         if st == STATUS_DEFERRED:
             # the direct solve failed (``solve_direct``): nothing is written, the fallback pass runs the slot
             return 0
-        status[p] = wp.int8(st)
-        overlap[p] = ov
-        slot_contact_law(
-            p,
-            st,
-            n,
-            ov,
-            0.5 * (pa + pb),
-            rr,
-            pair_i,
-            pair_j,
-            x,
-            v,
-            w,
-            mass,
-            equivalent_radius,
-            law,
-            dt,
-            hist_xi,
-            hist_es,
-            hist_rs,
-            f,
-            torque,
-            dissipated,
-            normal_force,
-            elastic,
-        )
+        contacts.status[p] = wp.int8(st)
+        contacts.overlap[p] = ov
+        slot_contact_law(p, st, n, ov, 0.5 * (pa + pb), rr, pairs, particles, state, contacts, law, dt)
         return 1
 
     # the geometry function is kept with its slot step, so its id is not reused while the cache holds it
@@ -152,70 +93,12 @@ def make_contact_kernel(
 
     @wp.kernel(enable_backward=False, **deterministic_options(deterministic))
     def contact_step(
-        pair_i: wp.array(dtype=wp.int32),
-        pair_j: wp.array(dtype=wp.int32),
-        pair_count: wp.array(dtype=wp.int32),
-        x: wp.array(dtype=wp.vec3),
-        q: wp.array(dtype=wp.quat),
-        v: wp.array(dtype=wp.vec3),
-        w: wp.array(dtype=wp.vec3),
-        semi_axes: wp.array(dtype=wp.vec3),
-        exponents_: wp.array(dtype=wp.vec2),
-        bounding_radius: wp.array(dtype=float),
-        equivalent_radius: wp.array(dtype=float),
-        mass: wp.array(dtype=float),
-        law: ContactLaw,
-        dt: float,
-        warm_a: wp.array(dtype=wp.vec2),
-        warm_b: wp.array(dtype=wp.vec2),
-        warm_flag: wp.array(dtype=wp.int8),
-        hist_xi: wp.array(dtype=wp.vec3),
-        hist_es: wp.array(dtype=float),
-        hist_rs: wp.array(dtype=float),
-        # outputs
-        status: wp.array(dtype=wp.int8),
-        overlap: wp.array(dtype=float),
-        normal_force: wp.array(dtype=float),
-        elastic: wp.array(dtype=float),
-        f: wp.array(dtype=wp.vec3),
-        torque: wp.array(dtype=wp.vec3),
-        dissipated: wp.array(dtype=wp.float64),
-        stats: wp.array(dtype=wp.int32),
+        pairs: Pairs, particles: Particles, state: ParticleState, contacts: PairContacts, law: ContactLaw, dt: float
     ):
         p = wp.tid()
-        if p >= wp.min(pair_count[0], pair_i.shape[0]):
+        if p >= wp.min(pairs.pair_count[0], pairs.pair_i.shape[0]):
             return
-        slot_step(
-            p,
-            pair_i,
-            pair_j,
-            pair_count,
-            x,
-            q,
-            v,
-            w,
-            semi_axes,
-            exponents_,
-            bounding_radius,
-            equivalent_radius,
-            mass,
-            law,
-            dt,
-            warm_a,
-            warm_b,
-            warm_flag,
-            hist_xi,
-            hist_es,
-            hist_rs,
-            status,
-            overlap,
-            normal_force,
-            elastic,
-            f,
-            torque,
-            dissipated,
-            stats,
-        )
+        slot_step(p, pairs, particles, state, contacts, law, dt)
 
     _KERNELS[key] = contact_step
     return contact_step
@@ -259,35 +142,12 @@ def _make_active_kernel(slot_step, mode: str, block_dim: int, max_registers: int
     def contact_active(
         active: wp.array(dtype=wp.int32),
         active_count: wp.array(dtype=wp.int32),
-        pair_i: wp.array(dtype=wp.int32),
-        pair_j: wp.array(dtype=wp.int32),
-        pair_count: wp.array(dtype=wp.int32),
-        x: wp.array(dtype=wp.vec3),
-        q: wp.array(dtype=wp.quat),
-        v: wp.array(dtype=wp.vec3),
-        w: wp.array(dtype=wp.vec3),
-        semi_axes: wp.array(dtype=wp.vec3),
-        exponents_: wp.array(dtype=wp.vec2),
-        bounding_radius: wp.array(dtype=float),
-        equivalent_radius: wp.array(dtype=float),
-        mass: wp.array(dtype=float),
+        pairs: Pairs,
+        particles: Particles,
+        state: ParticleState,
+        contacts: PairContacts,
         law: ContactLaw,
         dt: float,
-        warm_a: wp.array(dtype=wp.vec2),
-        warm_b: wp.array(dtype=wp.vec2),
-        warm_flag: wp.array(dtype=wp.int8),
-        hist_xi: wp.array(dtype=wp.vec3),
-        hist_es: wp.array(dtype=float),
-        hist_rs: wp.array(dtype=float),
-        # outputs
-        status: wp.array(dtype=wp.int8),
-        overlap: wp.array(dtype=float),
-        normal_force: wp.array(dtype=float),
-        elastic: wp.array(dtype=float),
-        f: wp.array(dtype=wp.vec3),
-        torque: wp.array(dtype=wp.vec3),
-        dissipated: wp.array(dtype=wp.float64),
-        stats: wp.array(dtype=wp.int32),
     ):
         k = wp.tid()
         if k >= active_count[0]:
@@ -297,37 +157,7 @@ def _make_active_kernel(slot_step, mode: str, block_dim: int, max_registers: int
             if p >= 0:
                 return
             p = -1 - p
-        done = slot_step(
-            p,
-            pair_i,
-            pair_j,
-            pair_count,
-            x,
-            q,
-            v,
-            w,
-            semi_axes,
-            exponents_,
-            bounding_radius,
-            equivalent_radius,
-            mass,
-            law,
-            dt,
-            warm_a,
-            warm_b,
-            warm_flag,
-            hist_xi,
-            hist_es,
-            hist_rs,
-            status,
-            overlap,
-            normal_force,
-            elastic,
-            f,
-            torque,
-            dissipated,
-            stats,
-        )
+        done = slot_step(p, pairs, particles, state, contacts, law, dt)
         if wp.static(DIRECT):
             if done == 0:
                 active[k] = -1 - p
@@ -389,74 +219,28 @@ def _make_classify_kernel(prefilter):
 
     @wp.kernel(enable_backward=False)
     def contact_classify(
-        pair_i: wp.array(dtype=wp.int32),
-        pair_j: wp.array(dtype=wp.int32),
-        pair_count: wp.array(dtype=wp.int32),
-        x: wp.array(dtype=wp.vec3),
-        q: wp.array(dtype=wp.quat),
-        v: wp.array(dtype=wp.vec3),
-        w: wp.array(dtype=wp.vec3),
-        semi_axes: wp.array(dtype=wp.vec3),
-        exponents_: wp.array(dtype=wp.vec2),
-        bounding_radius: wp.array(dtype=float),
-        equivalent_radius: wp.array(dtype=float),
-        mass: wp.array(dtype=float),
+        pairs: Pairs,
+        particles: Particles,
+        state: ParticleState,
+        contacts: PairContacts,
         law: ContactLaw,
         dt: float,
-        warm_a: wp.array(dtype=wp.vec2),
-        warm_flag: wp.array(dtype=wp.int8),
-        hist_xi: wp.array(dtype=wp.vec3),
-        hist_es: wp.array(dtype=float),
-        hist_rs: wp.array(dtype=float),
         # outputs
-        status: wp.array(dtype=wp.int8),
-        overlap: wp.array(dtype=float),
-        normal_force: wp.array(dtype=float),
-        elastic: wp.array(dtype=float),
-        f: wp.array(dtype=wp.vec3),
-        torque: wp.array(dtype=wp.vec3),
-        dissipated: wp.array(dtype=wp.float64),
         active: wp.array(dtype=wp.int32),
         active_count: wp.array(dtype=wp.int32),
     ):
         p = wp.tid()
-        if p >= wp.min(pair_count[0], pair_i.shape[0]):
+        if p >= wp.min(pairs.pair_count[0], pairs.pair_i.shape[0]):
             return
-        code = prefilter(
-            p, pair_i, pair_j, x, q, semi_axes, exponents_, bounding_radius, equivalent_radius, warm_a, warm_flag
-        )
+        code = prefilter(p, pairs, particles, state, contacts)
         if code == PREFILTER_PENDING:
             active[wp.atomic_add(active_count, 0, 1)] = p
             return
         zero3 = wp.vec3(0.0)
-        status[p] = wp.int8(STATUS_NONE)
-        overlap[p] = 0.0
+        contacts.status[p] = wp.int8(STATUS_NONE)
+        contacts.overlap[p] = 0.0
         # a rejected slot: the contact law only clears its history and outputs (no force)
-        slot_contact_law(
-            p,
-            STATUS_NONE,
-            zero3,
-            0.0,
-            zero3,
-            wp.vec2(0.0),
-            pair_i,
-            pair_j,
-            x,
-            v,
-            w,
-            mass,
-            equivalent_radius,
-            law,
-            dt,
-            hist_xi,
-            hist_es,
-            hist_rs,
-            f,
-            torque,
-            dissipated,
-            normal_force,
-            elastic,
-        )
+        slot_contact_law(p, STATUS_NONE, zero3, 0.0, zero3, wp.vec2(0.0), pairs, particles, state, contacts, law, dt)
 
     _CLASSIFY[id(prefilter)] = (prefilter, contact_classify)
     return contact_classify
@@ -472,90 +256,27 @@ def launch_compacted_contact_step(
     classify, active_kernel, fallback_kernel = kernels
     active = pairs.scratch
     active_count.zero_()
-    wp.launch(
-        classify,
-        dim=pairs.capacity,
-        inputs=[
-            pairs.pair_i,
-            pairs.pair_j,
-            pairs.pair_count,
-            state.x,
-            state.q,
-            state.v,
-            state.w,
-            model.semi_axes,
-            model.exponents,
-            model.bounding_radius,
-            model.equivalent_radius,
-            model.mass,
-            law,
-            float(dt),
-            contacts.warm_a,
-            contacts.warm_flag,
-            contacts.hist_xi,
-            contacts.hist_es,
-            contacts.hist_rs,
-        ],
-        outputs=[
-            contacts.status,
-            contacts.overlap,
-            contacts.normal_force,
-            contacts.elastic,
-            state.f,
-            state.t,
-            state.dissipated,
-            active,
-            active_count,
-        ],
-        device=model.device,
-    )
-    inputs, outputs = _slot_arrays(model, state, pairs, contacts, law, dt)
+    args = _bundles(model, state, pairs, contacts, law, dt)
+    wp.launch(classify, dim=pairs.capacity, inputs=args, outputs=[active, active_count], device=model.device)
     for kernel in (active_kernel, fallback_kernel):
         if kernel is not None:
-            wp.launch(
-                kernel, dim=pairs.capacity, inputs=[active, active_count] + inputs, outputs=outputs, device=model.device
-            )
+            wp.launch(kernel, dim=pairs.capacity, inputs=[active, active_count] + args, device=model.device)
 
 
-def _slot_arrays(model, state, pairs, contacts, law: ContactLaw, dt: float) -> tuple[list, list]:
-    """The (inputs, outputs) of ``slot_step``, in its order: what the fused kernel and the active kernel take."""
-    inputs = [
-        pairs.pair_i,
-        pairs.pair_j,
-        pairs.pair_count,
-        state.x,
-        state.q,
-        state.v,
-        state.w,
-        model.semi_axes,
-        model.exponents,
-        model.bounding_radius,
-        model.equivalent_radius,
-        model.mass,
+def _bundles(model, state, pairs, contacts, law: ContactLaw, dt: float) -> list:
+    """The arguments ``(pairs, particles, state, contacts, law, dt)`` of ``slot_step`` and of every kernel of the
+    stage, the bundles filled from the owners' current arrays (``bundles.py``)."""
+    return [
+        bundle(Pairs, pairs),
+        bundle(Particles, model),
+        bundle(ParticleState, state),
+        bundle(PairContacts, contacts),
         law,
         float(dt),
-        contacts.warm_a,
-        contacts.warm_b,
-        contacts.warm_flag,
-        contacts.hist_xi,
-        contacts.hist_es,
-        contacts.hist_rs,
     ]
-    outputs = [
-        contacts.status,
-        contacts.overlap,
-        contacts.normal_force,
-        contacts.elastic,
-        state.f,
-        state.t,
-        state.dissipated,
-        contacts.stats,
-    ]
-    return inputs, outputs
 
 
 def launch_contact_step(kernel, model, state, pairs, contacts, law: ContactLaw, dt: float) -> None:
     """Narrow phase and contact law of every slot of ``pairs`` in one launch, adding forces and torques to
     ``state.f``/``state.t``. No allocation, no host synchronisation (capturable)."""
-    inputs, outputs = _slot_arrays(model, state, pairs, contacts, law, dt)
-    wp.launch(kernel, dim=pairs.capacity, inputs=inputs, outputs=outputs, device=model.device)
+    wp.launch(kernel, dim=pairs.capacity, inputs=_bundles(model, state, pairs, contacts, law, dt), device=model.device)
