@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
+from sqwarp.kernels.bundles import Particles, ParticleState, Walls, bundle
 from sqwarp.kernels.contact_force import ContactLaw, clamp_radius, contact_radius, hertz_mindlin, rolling_torque
 from sqwarp.kernels.superquadric import mean_curvature, shape_funcs
 
@@ -28,180 +29,218 @@ KIND_PLANE = 0
 KIND_CYLINDER = 1
 
 
+@wp.func
+def used_slots(walls: Walls, base: int) -> int:
+    """Wall-contact slots in use of the particle whose slots start at entry ``base``."""
+    used = int(0)
+    for s_ in range(walls.slots):
+        if walls.slot_wall[base + s_] != wp.int8(0):
+            used = used + 1
+    return used
+
+
+@wp.func
+def wall_gap(rel: wp.vec3, nrm: wp.vec3, cyl: bool, Rc: float) -> float:
+    """Distance [m] of a particle's centre, at ``rel`` from the wall's point, to a plane wall with normal ``nrm``
+    or (``cyl``) to the surface of a cylinder wall of axis ``nrm`` and radius ``Rc``, positive on the domain's
+    side: compared with the bounding radius, a cheap rejection."""
+    gap = wp.dot(rel, nrm)
+    if cyl:
+        gap = Rc - wp.length(rel - nrm * wp.dot(rel, nrm))
+    return gap
+
+
+@wp.func
+def contact_slot(walls: Walls, base: int, k: int):
+    """The slot of the particle's contact with wall ``k`` (its slots start at entry ``base``): the one holding
+    wall k, else (a new contact) the first free one, whose history is clear, claimed for it; -1 where none is
+    free. Returns (slot entry, 1 if claimed now else 0)."""
+    h = int(-1)
+    free = int(-1)
+    for s_ in range(walls.slots):
+        sw = int(walls.slot_wall[base + s_])
+        if sw == k + 1:
+            h = base + s_
+        if sw == 0 and free < 0:
+            free = base + s_
+    claimed = int(0)
+    if h < 0 and free >= 0:
+        h = free
+        walls.slot_wall[h] = wp.int8(k + 1)
+        claimed = 1
+    return h, claimed
+
+
+@wp.func
+def release_slot(walls: Walls, base: int, k: int, law: ContactLaw) -> int:
+    """Free (cleared) the slot holding wall ``k`` of the particle whose slots start at ``base``, a contact that
+    just ended: free slots are clear (the slot table is saved and restored with the histories,
+    ``Contacts.state_dict``). Returns the slots freed (0 or 1)."""
+    freed = int(0)
+    for s_ in range(walls.slots):
+        hs = base + s_
+        if int(walls.slot_wall[hs]) == k + 1:
+            walls.hist_xi[hs] = wp.vec3(0.0)
+            walls.hist_es[hs] = 0.0
+            if law.radius_at_onset != 0:
+                walls.hist_rs[hs] = 0.0
+            walls.normal_force[hs] = 0.0
+            walls.elastic[hs] = 0.0
+            walls.slot_wall[hs] = wp.int8(0)
+            freed = freed + 1
+    return freed
+
+
 def make_wall_kernel(exponents: tuple[float, float] | None):
-    """Particle-wall force kernel for one exponent class (cached)."""
+    """Particle-wall force kernel for one exponent class (cached):
+    ``wall_forces(particles, state, walls, law, dt)``, one thread per particle, adding each particle's wall forces,
+    torques and dissipation to ``state`` and updating its wall-contact slots and the walls' work on it."""
     if exponents in _KERNELS:
         return _KERNELS[exponents]
     sf = shape_funcs(exponents)
 
-    @wp.kernel(enable_backward=False)
-    def wall_forces(
-        x: wp.array(dtype=wp.vec3),
-        q: wp.array(dtype=wp.quat),
-        v: wp.array(dtype=wp.vec3),
-        w: wp.array(dtype=wp.vec3),
-        semi_axes: wp.array(dtype=wp.vec3),
-        exponents_: wp.array(dtype=wp.vec2),
-        bounding_radius: wp.array(dtype=float),
-        equivalent_radius: wp.array(dtype=float),
-        mass: wp.array(dtype=float),
-        wall_point: wp.array(dtype=wp.vec3),
-        wall_normal: wp.array(dtype=wp.vec3),
-        wall_velocity: wp.array(dtype=wp.vec3),
-        wall_edge_dir: wp.array(dtype=wp.vec3),
-        wall_edge_min: wp.array(dtype=float),
-        wall_active: wp.array(dtype=wp.int32),
-        wall_kind: wp.array(dtype=wp.int32),
-        wall_radius: wp.array(dtype=float),
+    @wp.func
+    def deepest_point(
+        xc: wp.vec3, R: wp.mat33, abc: wp.vec3, mn: wp.vec2, P: wp.vec3, nrm: wp.vec3, cyl: bool, Rc: float
+    ):
+        """The particle's deepest point against a wall (module docstring) for its centre ``xc`` [m], rotation
+        ``R``, semi-axes and exponents. Returns (unit normal into the domain at the contact, towards the particle;
+        the deepest point in the body frame [m]; the overlap [m], > 0 where it crosses the wall; the contact point
+        [m], world, halfway into the overlap)."""
+        n_in = nrm
+        if cyl:
+            # inside a cylinder (axis nrm through P): the deepest point is where the surface normal is radial; a
+            # fixed-point iteration on the radial direction of the support point converges in a few steps because
+            # the particle is small against the cylinder radius
+            rel = xc - P
+            rp = rel - nrm * wp.dot(rel, nrm)
+            u = wp.vec3(1.0, 0.0, 0.0)
+            if wp.length(rp) > 1.0e-12:
+                u = wp.normalize(rp)
+            for _it in range(4):
+                sb0 = sf.support(wp.transpose(R) * u, abc, mn)
+                s0 = xc + R * sb0 - P
+                sp = s0 - nrm * wp.dot(s0, nrm)
+                if wp.length(sp) > 1.0e-12:
+                    u = wp.normalize(sp)
+            n_in = -u
+        sb = sf.support(wp.transpose(R) * (-n_in), abc, mn)
+        s = xc + R * sb
+        delta = -wp.dot(s - P, nrm)
+        if cyl:
+            sr = (s - P) - nrm * wp.dot(s - P, nrm)
+            delta = wp.length(sr) - Rc
+        c = s + n_in * (0.5 * delta)
+        return n_in, sb, delta, c
+
+    @wp.func
+    def wall_contact_law(
+        i: int,
+        k: int,
+        h: int,
+        n_in: wp.vec3,
+        sb: wp.vec3,
+        delta: float,
+        c: wp.vec3,
+        xc: wp.vec3,
+        abc: wp.vec3,
+        mn: wp.vec2,
+        cyl: bool,
+        Rc: float,
+        particles: Particles,
+        state: ParticleState,
+        walls: Walls,
         law: ContactLaw,
         dt: float,
-        slots: int,
-        hist_xi: wp.array(dtype=wp.vec3),
-        hist_es: wp.array(dtype=float),
-        hist_rs: wp.array(dtype=float),
-        # outputs
-        f: wp.array(dtype=wp.vec3),
-        torque: wp.array(dtype=wp.vec3),
-        dissipated: wp.array(dtype=wp.float64),
-        slot_wall: wp.array(dtype=wp.int8),
-        wall_normal_force: wp.array(dtype=float),
-        wall_elastic: wp.array(dtype=float),
-        wall_work: wp.array(dtype=wp.float64),
-        slot_overflow: wp.array(dtype=wp.int32),
     ):
+        """Contact law of particle ``i`` against wall ``k`` in slot entry ``h`` (-1: no slot free): the history
+        read from the slot (a contact without one starts from a clear history and keeps none; counted in
+        ``walls.overflow``, and ``Solver.simulate`` reruns the block with more slots), the Hertz-Mindlin law with
+        the wall's infinite mass and curvature radius, and the slot's new history and outputs stored. Returns the
+        contact force on the particle [N], its lever arm from the centre [m], the rolling torque [N m], and the
+        energies dissipated by the law and by rolling resistance [J]."""
+        xi_old = wp.vec3(0.0)
+        es_old = float(0.0)
+        rs_old = float(0.0)
+        if h >= 0:
+            xi_old = walls.hist_xi[h]
+            es_old = walls.hist_es[h]
+            if law.radius_at_onset != 0:
+                rs_old = walls.hist_rs[h]
+        else:
+            wp.atomic_add(walls.overflow, 0, 1)
+        NN, g, H = sf.gauge_hess(sb, abc, mn)
+        kc = wp.abs(mean_curvature(g, H))
+        if cyl:
+            # concave wall: 1/R* = 1/R_particle - 1/R_cylinder
+            kc = wp.max(kc - 1.0 / Rc, 0.0)
+        r_star = clamp_radius(1.0 / wp.max(kc, 1.0e-30), particles.equivalent_radius[i], law)
+        if law.radius_at_onset != 0:
+            r_star = contact_radius(r_star, rs_old, law)
+        r = c - xc
+        vc = state.v[i] + wp.cross(state.w[i], r) - walls.velocity[k]
+        vn = wp.dot(vc, n_in)
+        vt = vc - n_in * vn
+        mass = particles.mass[i]
+        fn, ft, hx, es, diss, el = hertz_mindlin(delta, vn, vt, n_in, xi_old, es_old, r_star, mass, dt, law)
+        fc = n_in * fn + ft
+        req = particles.equivalent_radius[i]
+        mr, dr = rolling_torque(state.w[i], fn, r_star, 0.4 * mass * req * req, dt, law)
+        if h >= 0:
+            walls.hist_xi[h] = hx
+            walls.hist_es[h] = es
+            if law.radius_at_onset != 0:
+                walls.hist_rs[h] = r_star
+            walls.normal_force[h] = fn
+            walls.elastic[h] = el
+        return fc, r, mr, diss, dr
+
+    @wp.kernel(enable_backward=False)
+    def wall_forces(particles: Particles, state: ParticleState, walls: Walls, law: ContactLaw, dt: float):
         i = wp.tid()
-        nw = wall_point.shape[0]
-        xi_ = x[i]
-        rb = bounding_radius[i]
+        xc = state.x[i]
+        rb = particles.bounding_radius[i]
         fsum = wp.vec3(0.0)
         tsum = wp.vec3(0.0)
         dsum = float(0.0)
         wsum = float(0.0)
         any_touch = int(0)
-        base = i * slots
+        base = i * walls.slots
         # slots in use (a particle far from every wall has none: its walls then cost no slot reads)
-        used = int(0)
-        for s_ in range(slots):
-            if slot_wall[base + s_] != wp.int8(0):
-                used = used + 1
-        for k in range(nw):
-            nrm = wall_normal[k]
-            P = wall_point[k]
+        used = used_slots(walls, base)
+        for k in range(walls.point.shape[0]):
+            nrm = walls.normal[k]
+            P = walls.point[k]
             touching = int(0)
-            cyl = wall_kind[k] == KIND_CYLINDER
-            Rc = wall_radius[k]
-            rel = xi_ - P
-            # cheap rejection with the bounding sphere: distance to the plane, or to the cylinder surface
-            gap = wp.dot(rel, nrm)
-            if cyl:
-                gap = Rc - wp.length(rel - nrm * wp.dot(rel, nrm))
-            if wall_active[k] != 0 and gap < rb:
-                R = wp.quat_to_matrix(q[i])
-                abc = semi_axes[i]
-                mn = exponents_[i]
-                n_in = nrm  # unit normal into the domain at the contact (towards the particle)
-                if cyl:
-                    # inside a cylinder (axis nrm through P): the deepest point is where the surface normal is
-                    # radial; a fixed-point iteration on the radial direction of the support point converges in
-                    # a few steps because the particle is small against the cylinder radius
-                    rp = rel - nrm * wp.dot(rel, nrm)
-                    u = wp.vec3(1.0, 0.0, 0.0)
-                    if wp.length(rp) > 1.0e-12:
-                        u = wp.normalize(rp)
-                    for _it in range(4):
-                        sb0 = sf.support(wp.transpose(R) * u, abc, mn)
-                        s0 = xi_ + R * sb0 - P
-                        sp = s0 - nrm * wp.dot(s0, nrm)
-                        if wp.length(sp) > 1.0e-12:
-                            u = wp.normalize(sp)
-                    n_in = -u
-                sb = sf.support(wp.transpose(R) * (-n_in), abc, mn)
-                s = xi_ + R * sb
-                delta = -wp.dot(s - P, nrm)
-                if cyl:
-                    sr = (s - P) - nrm * wp.dot(s - P, nrm)
-                    delta = wp.length(sr) - Rc
-                c = s + n_in * (0.5 * delta)
-                if delta > 0.0 and wp.dot(c - P, wall_edge_dir[k]) >= wall_edge_min[k]:
+            cyl = walls.kind[k] == KIND_CYLINDER
+            Rc = walls.radius[k]
+            if walls.active[k] != 0 and wall_gap(xc - P, nrm, cyl, Rc) < rb:
+                R = wp.quat_to_matrix(state.q[i])
+                abc = particles.semi_axes[i]
+                mn = particles.exponents[i]
+                n_in, sb, delta, c = deepest_point(xc, R, abc, mn, P, nrm, cyl, Rc)
+                if delta > 0.0 and wp.dot(c - P, walls.edge_dir[k]) >= walls.edge_min[k]:
                     touching = 1
-                    # this contact's slot: the one holding wall k, else (a new contact) the first free one,
-                    # whose history is clear
-                    h = int(-1)
-                    free = int(-1)
-                    for s_ in range(slots):
-                        sw = int(slot_wall[base + s_])
-                        if sw == k + 1:
-                            h = base + s_
-                        if sw == 0 and free < 0:
-                            free = base + s_
-                    if h < 0 and free >= 0:
-                        h = free
-                        slot_wall[h] = wp.int8(k + 1)
-                        used = used + 1
-                    xi_old = wp.vec3(0.0)
-                    es_old = float(0.0)
-                    rs_old = float(0.0)
-                    if h >= 0:
-                        xi_old = hist_xi[h]
-                        es_old = hist_es[h]
-                        if law.radius_at_onset != 0:
-                            rs_old = hist_rs[h]
-                    else:
-                        # more walls touched at once than slots: this contact starts from a clear history
-                        # and keeps none; counted, and Solver.simulate reruns the block with more slots
-                        wp.atomic_add(slot_overflow, 0, 1)
-                    NN, g, H = sf.gauge_hess(sb, abc, mn)
-                    kc = wp.abs(mean_curvature(g, H))
-                    if cyl:
-                        # concave wall: 1/R* = 1/R_particle - 1/R_cylinder
-                        kc = wp.max(kc - 1.0 / Rc, 0.0)
-                    r_star = clamp_radius(1.0 / wp.max(kc, 1.0e-30), equivalent_radius[i], law)
-                    if law.radius_at_onset != 0:
-                        r_star = contact_radius(r_star, rs_old, law)
-                    r = c - xi_
-                    vc = v[i] + wp.cross(w[i], r) - wall_velocity[k]
-                    vn = wp.dot(vc, n_in)
-                    vt = vc - n_in * vn
-                    fn, ft, hx, es, diss, el = hertz_mindlin(
-                        delta, vn, vt, n_in, xi_old, es_old, r_star, mass[i], dt, law
+                    h, claimed = contact_slot(walls, base, k)
+                    used = used + claimed
+                    fc, r, mr, diss, dr = wall_contact_law(
+                        i, k, h, n_in, sb, delta, c, xc, abc, mn, cyl, Rc, particles, state, walls, law, dt
                     )
-                    fc = n_in * fn + ft
-                    req = equivalent_radius[i]
-                    mr, dr = rolling_torque(w[i], fn, r_star, 0.4 * mass[i] * req * req, dt, law)
                     fsum = fsum + fc
                     tsum = tsum + wp.cross(r, fc) + mr
                     dsum = dsum + diss + dr
                     # work done on the particle by a moving wall (the dissipation above uses the relative
                     # velocity, so this closes the energy balance of a lifted tube or a pushed gate)
-                    wsum = wsum + wp.dot(fc, wall_velocity[k]) * dt
-                    if h >= 0:
-                        hist_xi[h] = hx
-                        hist_es[h] = es
-                        if law.radius_at_onset != 0:
-                            hist_rs[h] = r_star
-                        wall_normal_force[h] = fn
-                        wall_elastic[h] = el
+                    wsum = wsum + wp.dot(fc, walls.velocity[k]) * dt
                     any_touch = 1
             if touching == 0 and used > 0:
-                # a contact that just ended frees its slot, cleared (free slots are clear: the slot table is
-                # saved and restored with the histories, Contacts.state_dict)
-                for s_ in range(slots):
-                    hs = base + s_
-                    if int(slot_wall[hs]) == k + 1:
-                        hist_xi[hs] = wp.vec3(0.0)
-                        hist_es[hs] = 0.0
-                        if law.radius_at_onset != 0:
-                            hist_rs[hs] = 0.0
-                        wall_normal_force[hs] = 0.0
-                        wall_elastic[hs] = 0.0
-                        slot_wall[hs] = wp.int8(0)
-                        used = used - 1
+                used = used - release_slot(walls, base, k, law)
         if any_touch != 0:
             # only this thread adds wall terms to particle i, and a particle touching no wall adds zeros
-            wp.atomic_add(f, i, fsum)
-            wp.atomic_add(torque, i, tsum)
-            wp.atomic_add(dissipated, i, wp.float64(dsum))
-            wall_work[i] = wall_work[i] + wp.float64(wsum)
+            wp.atomic_add(state.f, i, fsum)
+            wp.atomic_add(state.t, i, tsum)
+            wp.atomic_add(state.dissipated, i, wp.float64(dsum))
+            walls.work[i] = walls.work[i] + wp.float64(wsum)
 
     _KERNELS[exponents] = wall_forces
     return wall_forces
@@ -232,6 +271,8 @@ class WallArrays:
     slots as walls it touches at once, not one per wall: 3 slots against 5-6 walls in a box save 50-75 bytes per
     particle. With more walls touched than slots the kernel counts an overflow (:attr:`overflow`) and
     :meth:`Solver.simulate` reruns the block with a slot more (:meth:`set_slots`); with ``slots = W`` none occurs.
+    The wall kernel reads and writes these arrays through its ``Walls`` bundle (``bundles.py``: the fields have
+    the names of the attributes here).
     """
 
     def __init__(self, walls, particle_count: int, device: str, slots: int | None = None) -> None:
@@ -359,41 +400,7 @@ def launch_wall_forces(kernel, model, state, walls: WallArrays, law: ContactLaw,
     wp.launch(
         kernel,
         dim=model.particle_count,
-        inputs=[
-            state.x,
-            state.q,
-            state.v,
-            state.w,
-            model.semi_axes,
-            model.exponents,
-            model.bounding_radius,
-            model.equivalent_radius,
-            model.mass,
-            walls.point,
-            walls.normal,
-            walls.velocity,
-            walls.edge_dir,
-            walls.edge_min,
-            walls.active,
-            walls.kind,
-            walls.radius,
-            law,
-            float(dt),
-            walls.slots,
-            walls.hist_xi,
-            walls.hist_es,
-            walls.hist_rs,
-        ],
-        outputs=[
-            state.f,
-            state.t,
-            state.dissipated,
-            walls.slot_wall,
-            walls.normal_force,
-            walls.elastic,
-            walls.work,
-            walls.overflow,
-        ],
+        inputs=[bundle(Particles, model), bundle(ParticleState, state), bundle(Walls, walls), law, float(dt)],
         device=model.device,
     )
 
