@@ -30,8 +30,8 @@ class Contacts:
     Args:
         pairs: the :class:`~sqwarp.pairlist.PairList`.
         data: the :class:`~sqwarp.contact_data.ContactData` of its slots (same capacity).
-        walls: the ``WallArrays`` (``kernels/walls.py``) whose slot table this object carries (the wall
-            kernels' argument bundle; its motion arrays are the :class:`~sqwarp.control.Control`'s).
+        walls: the ``WallArrays`` (``kernels/walls.py``) whose slot table this object carries (the arrays of the
+            wall kernel's ``Walls`` bundle; its motion arrays are the :class:`~sqwarp.control.Control`'s).
 
     Made by :meth:`sqwarp.solver.Solver.new_contacts` (or the solver's own, ``solver.contact_set``).
     """

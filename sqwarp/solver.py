@@ -321,7 +321,7 @@ class Solver:
         if control is not None and control is not self.control:
             self.control = control
             self._graph = None
-        # the wall kernels take one bundle: its motion arrays are the control's
+        # the wall kernel's bundle is filled from one owner (WallArrays): its motion arrays are the control's
         wa, c = self.walls, self.control
         if wa.velocity is not c.velocity or wa.active is not c.active or wa.point is not c.point:
             wa.point, wa.velocity, wa.active = c.point, c.velocity, c.active
