@@ -49,9 +49,9 @@ _HELPERS: dict[str, Helpers] = {}
 def helpers(T: Types) -> Helpers:
     """Small device functions of one precision, shared by the narrow phase's modules (cached):
     ``tangent_basis(nu) -> (t1, t2)``, an orthonormal basis of the plane normal to the unit vector ``nu``;
-    ``finite3(v) -> int``, 1 where every component of ``v`` is finite; ``lerp_shape(abc, mn, r, s) -> (abc_s,
-    mn_s)``, the homotopy's shape at stage ``s`` in [0, 1] from the sphere of radius ``r`` (``s = 0``) to
-    ``(abc, mn)`` (``s = 1``)."""
+    ``finite3(v) -> int``, 1 where the sum of ``v``'s components is finite (so is each of them);
+    ``lerp_shape(abc, mn, r, s) -> (abc_s, mn_s)``, the homotopy's shape at stage ``s`` in [0, 1] from the sphere of
+    radius ``r`` (``s = 0``) to ``(abc, mn)`` (``s = 1``)."""
     if T.name in _HELPERS:
         return _HELPERS[T.name]
     scalar, vec2, vec3 = T.scalar, T.vec2, T.vec3
