@@ -107,8 +107,8 @@ def make_contact_kernel(
 _COMPACTED: dict = {}
 _ACTIVE: dict = {}
 
-# The active kernels' launch options on CUDA. In float32 the direct-solve kernel needs 144-146 registers per thread
-# for one exponent class (176 for mixed exponents; ptxas, sm_90; bench/cuda_codegen.py), so a 256-thread block
+# The active kernels' launch options on CUDA. In float32 the direct-solve kernel needs 142-146 registers per thread
+# for one exponent class (168 for mixed exponents; ptxas, sm_90; bench/cuda_codegen.py), so a 256-thread block
 # fits once in an SM's 64 K registers (8 warps) and a 128-thread block three times (12 warps): more warps to hide
 # the latency of the gathers and of the Newton iterations' dependent arithmetic. No shared memory or barriers, so
 # nothing else depends on the block size.

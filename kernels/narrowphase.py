@@ -498,7 +498,7 @@ def make_pair_stages(
       on that slot then gives exactly what it gives in one pass. Elsewhere the two agree: the fallback runs only
       where a direct solve failed. The homotopy fallback holds a second solver (general exponents) inline, which
       the GPU compiler allocates registers for in every thread even though few pairs need it (ptxas, sm_90,
-      float32: 237-255 registers per thread with it, 144-176 without; ``bench/cuda_codegen.py``)."""
+      float32: 229-255 registers per thread with it, 142-168 without; ``bench/cuda_codegen.py``)."""
     settings = settings or NarrowphaseSettings()
     make_pair_geometry(exponents, settings, precision, False)
     return _STAGES[(exponents, settings, precision, False)]
