@@ -13,42 +13,26 @@ For a pair (A, B):
   indeterminacy of face-face contacts of blocky particles).
 * curvature radii ``1/|K|`` of each surface at its own point (the contact law clamps and combines them).
 
+The narrow phase is three algorithms, a module each:
+
+* ``deepest_point.py``: the deepest-point solve, Newton's method on A's surface from the pair's warm start or the
+  centre-line point, with a homotopy fallback from the volume-equivalent spheres;
+* ``common_normal.py``: the optional refinement of a touching pair to the common normal
+  (``NarrowphaseSettings.common_normal``, ``Solver(contact_geometry="common_normal")``), an energy-conserving
+  contact geometry;
+* this module: the assembly of a pair's geometry from them (:func:`make_pair_geometry`): the bounding-sphere and
+  box filters, the separating-axis cull of pairs that stay apart, both solves (B's skipped where A's deepest point
+  lies outside B), the normal, overlap and curvature radii above, the warm starts and flags, and the narrow-phase
+  kernel that stores them (the solver's contact stage, ``contact_step.py``, calls the same device functions).
+
 A solve that has not converged after the fallback is flagged and counted as a failure only if its result is a
 contact (its forces are applied); for a separated pair it is simply continued from its warm start next step.
-
-Common normal (``NarrowphaseSettings.common_normal``, ``Solver(contact_geometry="common_normal")``, off by
-default): the deepest-point overlap is not a potential of the force it drives (its gradient differs from the
-normal and from the lever arms by O(delta / size)), so a frictionless, undamped collision of blocky bodies does
-net work (``tests/test_blocky.py``). The option refines each touching pair to a stationary direction of the
-separation ``o(n) = h_A(n) + h_B(-n) - n . (x_B - x_A)`` (h: support functions), starting from A's support point
-in the deepest points' normal and going only downhill in o: the overlap is ``o(n)``, the points are the support
-points of A in ``n`` and of B in ``-n`` (their normals are exactly +-n), and where converged ``p_A - p_B = o n``.
-By the envelope theorem the gradients of o with respect to the relative position and rotations are then the
-normal and the lever arms to those points, so with a contact radius fixed per contact
-(``Material.curvature_radius_update = "onset"``) the Hertz force is a potential force. Refinements that stop
-short of their tolerance (common for blocky bodies with large face-to-face overlaps) keep their last iterate,
-are flagged (``FLAG_CN_UNCONVERGED``) and counted (``STAT_CN_UNCONVERGED``).
-
-Each constrained minimisation is solved by Newton's method on the surface of A itself: the surface is a level set
-of a degree-one homogeneous gauge, so ``y -> y / N_A(y)`` (A's body frame) is an exact retraction onto it. A step
-solves the 2x2 tangent-plane system of the Lagrangian Hessian ``P (Hess f + lambda H_A) P`` with
-``lambda = -grad f . g_A / |g_A|^2`` (this is the 4x4 KKT Newton step in (point, multiplier), reduced to the
-tangent plane), regularised to be positive definite, capped to a trust radius and globalised by an Armijo
-backtracking line search on the objective ``f = N_B`` itself. Converged when the sine of the angle between the
-two gradients is below ``tol``.
-
-Start: the better (lower ``N_B``) of the pair's stored solution (warm start, in A's body frame, carried across
-pair-list rebuilds) and the centre-line point. Fallback, for new contacts whose first solve fails and for failed
-warm starts: a homotopy that morphs both bodies from their volume-equivalent spheres (solved in closed form) to
-their real shapes in ``stages`` steps, Newton at each. A pair that still fails is flagged, counted, and uses its
-best iterate; outputs are never NaN (a non-finite iterate is replaced by the centre-line point).
 
 Precision: the solve runs in float32 (default) or float64 (``make_narrowphase_kernel(..., precision=...)``), from
 one source (``superquadric.py`` explains how). The kernel's arrays are float32 either way: in float64 the inputs
 of a pair (positions, unit quaternions, renormalised in float64, semi-axes, exponents, equivalent radii, warm
 starts) are widened once after the float32 bounding-sphere and box tests, and the outputs rounded once at the
-end. The settings (``tol``, ``tol_stall``) are the same for both; only the allowances for the round-off of the
-objective (``_RESOLUTION``, about 8 ulp of ``f``) follow the precision.
+end.
 
 (No ``from __future__ import annotations``: see ``superquadric.py``.)
 """
@@ -57,6 +41,9 @@ from dataclasses import dataclass
 
 import warp as wp
 from sqwarp.kernels.broadphase import obb_overlap
+from sqwarp.kernels.bundles import PairContacts, Pairs, Particles, ParticleState, bundle
+from sqwarp.kernels.common_normal import make_common_normal_geometry
+from sqwarp.kernels.deepest_point import make_deepest
 from sqwarp.kernels.superquadric import Types, precision_types, shape_funcs
 
 STATUS_NONE = 0
@@ -121,16 +108,6 @@ class NarrowphaseSettings:
     1e-3 of this fraction of it."""
 
 
-# Round-off allowance of one evaluation of the objective f = N_B, relative to |f| (about 8 ulp): the Armijo test
-# accepts steps within it, and the stall tests treat decreases below it as no decrease.
-_RESOLUTION = {"float32": 1.0e-6, "float64": 2.0e-15}
-# Resolution of the witness points' offset relative to the pair's size: the floor of the common-normal
-# refinement's convergence test. In float32 the offset is noise at about 1e-5 (measured on blocky pairs): the
-# normal, the gradient direction at A's point, is resolved to ~1e-7 rad, and B's support point moves by that
-# times B's radius of curvature, up to ~100 sizes on the nearly flat faces of a blocky body.
-_POINT_RESOLUTION = {"float32": 1.0e-5, "float64": 1.0e-13}
-
-
 @wp.func
 def oct_encode(v: wp.vec3) -> wp.vec2:
     """Direction of ``v`` (any length, nonzero) as two float32 coordinates: the octahedral map, ``v / |v|_1``
@@ -175,385 +152,279 @@ def oct_decode(e: wp.vec2) -> wp.vec3:
     return wp.vec3(x, y, z)
 
 
-@dataclass(frozen=True)
-class _Helpers:
-    tangent_basis: object
-    finite3: object
-    lerp_shape: object
+_STAGES: dict = {}
+_GEOMETRY: dict = {}
+_KERNELS: dict = {}
 
 
-_HELPERS: dict[str, _Helpers] = {}
+@wp.func
+def _no_contact(status: int, info: int):
+    """The outputs of a slot with no contact geometry (see :func:`make_pair_geometry`): ``status``, zero normal,
+    overlap, points and radii, and ``info``."""
+    zero3 = wp.vec3(0.0)
+    return status, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), info
 
 
-def _helpers(T: Types) -> _Helpers:
-    """Small device functions of one precision (cached)."""
-    if T.name in _HELPERS:
-        return _HELPERS[T.name]
-    scalar, vec2, vec3 = T.scalar, T.vec2, T.vec3
-
-    @wp.func
-    def _tangent_basis(nu: vec3):
-        e = vec3(scalar(0.0), scalar(0.0), scalar(1.0))
-        if wp.abs(nu[2]) > scalar(0.8):
-            e = vec3(scalar(1.0), scalar(0.0), scalar(0.0))
-        t1 = wp.normalize(wp.cross(nu, e))
-        t2 = wp.cross(nu, t1)
-        return t1, t2
+def _make_setup(T: Types):
+    """Device functions of a pair's data in the solve's precision ``T``: ``frames(xa, xb, qa, qb, sa, sb, ea, eb,
+    ra, rb)`` from the float32 centres, quaternions, semi-axes, exponents and equivalent radii of A and B, and
+    ``setup(p, pairs, particles, state)`` of the pair in slot ``p``, both returning ``(XA, XB, D, sA, sB, eA, eB,
+    rA, rB, RA, RB, M, t)``: centres, ``D = XB - XA``, semi-axes, exponents, equivalent radii, rotations and the
+    frames (A's body frame -> B's: ``z = M y + t``)."""
+    scalar, vec2, vec3, quat = T.scalar, T.vec2, T.vec3, T.quat
+    WIDE = T.name != "float32"
 
     @wp.func
-    def _finite3(v: vec3) -> int:
-        s = v[0] + v[1] + v[2]
-        if wp.isfinite(s):
-            return 1
-        return 0
-
-    @wp.func
-    def _lerp_shape(abc: vec3, mn: vec2, r: scalar, s: scalar):
-        two = vec2(scalar(2.0), scalar(2.0))
-        return vec3(r, r, r) + (abc - vec3(r, r, r)) * s, two + (mn - two) * s
-
-    h = _Helpers(_tangent_basis, _finite3, _lerp_shape)
-    _HELPERS[T.name] = h
-    return h
-
-
-def _make_solver(fa, fb):
-    """Newton-on-the-surface solver for one pair of function sets (A's and B's exponent classes, one precision)."""
-    T = fa.types
-    scalar, vec3, vec2, mat33 = T.scalar, T.vec3, T.vec2, T.mat33
-    h = _helpers(T)
-    _tangent_basis, _finite3 = h.tangent_basis, h.finite3
-    RES = _RESOLUTION[T.name]
-
-    @wp.func
-    def solve(
-        y0: vec3,
-        abcA: vec3,
-        mnA: vec2,
-        abcB: vec3,
-        mnB: vec2,
-        M: mat33,
-        t: vec3,
-        max_iter: int,
-        tol: scalar,
-        tol_stall: scalar,
+    def frames(
+        xa: wp.vec3,
+        xb: wp.vec3,
+        qa: wp.quat,
+        qb: wp.quat,
+        sa: wp.vec3,
+        sb: wp.vec3,
+        ea: wp.vec2,
+        eb: wp.vec2,
+        ra: float,
+        rb: float,
     ):
-        """Minimise f(y) = N_B(M y + t) over N_A(y) = 1 (A's body frame). Returns (y, converged, iterations,
-        f(y))."""
-        Mt = wp.transpose(M)
-        y = y0 / fa.gauge(y0, abcA, mnA)
-        fy = fb.gauge(M * y + t, abcB, mnB)
-        amin = wp.min(abcA[0], wp.min(abcA[1], abcA[2]))
-        trust = scalar(0.5) * amin
-        conv = int(0)
-        it = int(0)
-        done = int(0)
-        flat = int(0)
-        while done == 0:
-            NA, gA, HA = fa.gauge_hess(y, abcA, mnA)
-            NB, gB, HB = fb.gauge_hess(M * y + t, abcB, mnB)
-            gf = Mt * gB
-            gA2 = wp.dot(gA, gA)
-            nu = gA / wp.sqrt(gA2)
-            t1, t2 = _tangent_basis(nu)
-            r1 = wp.dot(t1, gf)
-            r2 = wp.dot(t2, gf)
-            rn = wp.sqrt(r1 * r1 + r2 * r2)
-            gfn = wp.length(gf)
-            if rn <= tol * gfn and wp.dot(gf, gA) < scalar(0.0):
-                conv = 1
-                done = 1
-            elif it >= max_iter:
-                done = 1
-            else:
-                lam = -wp.dot(gf, gA) / gA2
-                L = Mt * HB * M + HA * lam
-                h11 = wp.dot(t1, L * t1)
-                h12 = wp.dot(t1, L * t2)
-                h22 = wp.dot(t2, L * t2)
-                # smallest eigenvalue of the 2x2 tangent Hessian; shift it to a positive floor so the step is a
-                # descent direction (Levenberg-style), also where the problem is locally non-convex
-                tr = h11 + h22
-                det = h11 * h22 - h12 * h12
-                disc = wp.sqrt(wp.max(scalar(0.25) * tr * tr - det, scalar(0.0)))
-                lmin = scalar(0.5) * tr - disc
-                floor = scalar(1.0e-3) * (wp.abs(h11) + wp.abs(h22)) + scalar(1.0e-6) * gfn / amin
-                mu = scalar(0.0)
-                if lmin < floor:
-                    mu = floor - lmin
-                a11 = h11 + mu
-                a22 = h22 + mu
-                dd = a11 * a22 - h12 * h12
-                s1 = -(a22 * r1 - h12 * r2) / dd
-                s2 = -(a11 * r2 - h12 * r1) / dd
-                sn = wp.sqrt(s1 * s1 + s2 * s2)
-                if sn > trust:
-                    s1 = s1 * trust / sn
-                    s2 = s2 * trust / sn
-                slope = r1 * s1 + r2 * s2
-                alpha = scalar(1.0)
-                accepted = int(0)
-                k = int(0)
-                yt = y
-                ft = fy
-                # Armijo backtracking on f itself; the RES |f| allowance (about 8 eps |f|) absorbs round-off noise
-                # in f near the optimum, where the predicted decrease falls below the resolution of f
-                while k < 12 and accepted == 0:
-                    yt = y + (t1 * s1 + t2 * s2) * alpha
-                    yt = yt / fa.gauge(yt, abcA, mnA)
-                    ft = fb.gauge(M * yt + t, abcB, mnB)
-                    if ft <= fy + scalar(1.0e-4) * alpha * slope + wp.static(scalar(RES)) * wp.abs(fy):
-                        accepted = 1
-                    else:
-                        alpha = alpha * scalar(0.5)
-                    k = k + 1
-                if accepted == 1 and _finite3(yt) == 1:
-                    # stagnation at the resolution of f on a flat objective (face-face contacts of blocky bodies):
-                    # two accepted steps in a row that change f by less than RES |f| with the gradients within
-                    # 0.6 degrees of alignment are as converged as the precision allows
-                    if fy - ft <= wp.static(scalar(RES)) * wp.abs(fy) and rn <= scalar(1.0e-2) * gfn:
-                        flat = flat + 1
-                    else:
-                        flat = 0
-                    y = yt
-                    fy = ft
-                    it = it + 1
-                    if flat >= 2 and wp.dot(gf, gA) < scalar(0.0):
-                        conv = 1
-                        done = 1
-                else:
-                    # no decrease found: accept a nearly stationary point, or one where the quadratic model's
-                    # whole predicted decrease (-slope/2 for the Newton step) is below the resolution of f
-                    # (RES |f|): no better point is distinguishable (flat faces of blocky bodies)
-                    if wp.dot(gf, gA) < scalar(0.0):
-                        if rn <= tol_stall * gfn or scalar(0.5) * wp.abs(slope) <= wp.static(scalar(RES)) * wp.abs(fy):
-                            conv = 1
-                    done = 1
-        return y, conv, it, fy
+        # the solve's precision: the conversions below are identities in float32, widenings in float64
+        qA = quat(qa)
+        qB = quat(qb)
+        if wp.static(WIDE):
+            # a float32 unit quaternion is unit only to ~1e-7, and quat_to_matrix assumes |q| = 1
+            qA = wp.normalize(qA)
+            qB = wp.normalize(qB)
+        XA = vec3(xa)
+        XB = vec3(xb)
+        D = XB - XA
+        sA = vec3(sa)
+        sB = vec3(sb)
+        eA = vec2(ea)
+        eB = vec2(eb)
+        rA = scalar(ra)
+        rB = scalar(rb)
+        RA = wp.quat_to_matrix(qA)
+        RB = wp.quat_to_matrix(qB)
+        # A's body frame -> B's body frame: z = M y + t
+        M = wp.transpose(RB) * RA
+        t = -(wp.transpose(RB) * D)
+        return XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t
+
+    @wp.func
+    def setup(p: int, pairs: Pairs, particles: Particles, state: ParticleState):
+        i = pairs.pair_i[p]
+        j = pairs.pair_j[p]
+        return frames(
+            state.x[i],
+            state.x[j],
+            state.q[i],
+            state.q[j],
+            particles.semi_axes[i],
+            particles.semi_axes[j],
+            particles.exponents[i],
+            particles.exponents[j],
+            particles.equivalent_radius[i],
+            particles.equivalent_radius[j],
+        )
+
+    return frames, setup
+
+
+def _make_prefilter(spec, frames, cull: bool):
+    """Device function ``prefilter(p, pairs, particles, state, contacts) -> int``: ``PREFILTER_PENDING`` if the
+    pair in slot ``p`` needs the solves, ``PREFILTER_FILTERED`` if the bounding-sphere or box filter rejects it,
+    ``PREFILTER_CULLED`` if the separating-axis cull (with ``cull``) proves it apart. Reads only; the cull reuses
+    the filters' loads (``frames`` of :func:`_make_setup`)."""
+    scalar, vec3 = spec.types.scalar, spec.types.vec3
+    CULL = bool(cull)
+
+    @wp.func
+    def prefilter(p: int, pairs: Pairs, particles: Particles, state: ParticleState, contacts: PairContacts) -> int:
+        i = pairs.pair_i[p]
+        j = pairs.pair_j[p]
+        xa = state.x[i]
+        xb = state.x[j]
+        if wp.length(xb - xa) >= particles.bounding_radius[i] + particles.bounding_radius[j]:
+            return PREFILTER_FILTERED
+        qa = state.q[i]
+        qb = state.q[j]
+        sa = particles.semi_axes[i]
+        sb = particles.semi_axes[j]
+        if obb_overlap(xa, qa, sa, xb, qb, sb) == 0:
+            return PREFILTER_FILTERED
+        if wp.static(CULL):
+            wf = int(contacts.warm_flag[p])
+            if (wf & (WARM_A | WARM_APART)) == (WARM_A | WARM_APART):
+                ea = particles.exponents[i]
+                eb = particles.exponents[j]
+                ra = particles.equivalent_radius[i]
+                rb = particles.equivalent_radius[j]
+                XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t = frames(xa, xb, qa, qb, sa, sb, ea, eb, ra, rb)
+                # separating axis n = A's outward normal at its stored deepest point (the direction in which A
+                # came closest to B at the last solve). By the separating-axis theorem the convex bodies are
+                # apart if o(n) = h_A(n) + h_B(-n) - n . (x_B - x_A) < 0 (h: support functions, exact for any
+                # unit n). grad N_A is degree-0 homogeneous, so it is the same at the stored direction as at the
+                # surface point in it, and by Euler's relation (y . grad N_A = N_A = 1 there) h_A(n) =
+                # 1 / |grad N_A|. The direction is scaled to A's size first so that powers of it stay in range.
+                yw = vec3(oct_decode(contacts.warm_a[p])) * rA
+                Nw, gw = spec.gauge_grad(yw, sA, eA)
+                glen = wp.length(gw)
+                nA = gw / glen
+                nB = -(M * nA)  # -n in B's body frame
+                sep = scalar(1.0) / glen + wp.dot(nB, spec.support(nB, sB, eB)) - wp.dot(RA * nA, D)
+                if sep < -wp.static(scalar(CULL_MARGIN)) * (rA + rB):
+                    # still apart: no solve; the warm start and its flags are kept for the next step
+                    return PREFILTER_CULLED
+        return PREFILTER_PENDING
+
+    return prefilter
+
+
+def _make_point_geometry(spec):
+    """Device functions of the geometry the two deepest points define (module docstring), in the solve's
+    precision: ``points(ya, yb, XA, XB, sA, sB, eA, eB, RA, RB) -> (n, pa, pb, delta, gA, HA, gB, HB)`` (normal,
+    world points, overlap, and the gauges' gradients and Hessians at the points, body frames) and
+    ``curvature_radii(gA, HA, gB, HB) -> vec2`` (``1/|K_mean|`` of each surface, float32)."""
+    T = spec.types
+    scalar, vec2, vec3, mat33 = T.scalar, T.vec2, T.vec3, T.mat33
+
+    @wp.func
+    def points(ya: vec3, yb: vec3, XA: vec3, XB: vec3, sA: vec3, sB: vec3, eA: vec2, eB: vec2, RA: mat33, RB: mat33):
+        NA, gA, HA = spec.gauge_hess(ya, sA, eA)
+        NB, gB, HB = spec.gauge_hess(yb, sB, eB)
+        na = RA * wp.normalize(gA)
+        nb = RB * wp.normalize(gB)
+        n = wp.normalize(na - nb)
+        pa = XA + RA * ya
+        pb = XB + RB * yb
+        delta = wp.dot(pa - pb, n)
+        return n, pa, pb, delta, gA, HA, gB, HB
+
+    @wp.func
+    def curvature_radii(gA: vec3, HA: mat33, gB: vec3, HB: mat33):
+        ka = wp.abs(spec.mean_curvature(gA, HA))
+        kb = wp.abs(spec.mean_curvature(gB, HB))
+        tiny = scalar(1.0e-30)
+        return wp.vec2(float(scalar(1.0) / wp.max(ka, tiny)), float(scalar(1.0) / wp.max(kb, tiny)))
+
+    return points, curvature_radii
+
+
+def _make_solve(spec, setup, deepest, refine, defer: bool):
+    """Device function ``solve(p, pairs, particles, state, contacts)``: both deepest-point solves (``deepest``,
+    ``deepest_point.make_deepest``) and the geometry of the pair in slot ``p`` that the prefilter passed, refined to
+    the common normal by ``refine`` (``common_normal.make_common_normal_geometry``; None: not refined), with
+    :func:`make_pair_geometry`'s outputs. With ``defer`` (``deepest`` built without the fallback) a pair whose
+    direct solve fails returns ``STATUS_DEFERRED`` having written nothing, its warm starts included, so that the
+    pass that then runs it with the fallback starts from the same data as the one-pass stage does."""
+    scalar, vec3 = spec.types.scalar, spec.types.vec3
+    DEFER = bool(defer)
+    COMMON = refine is not None
+    points, curvature_radii = _make_point_geometry(spec)
+
+    @wp.func
+    def solve(p: int, pairs: Pairs, particles: Particles, state: ParticleState, contacts: PairContacts):
+        XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t = setup(p, pairs, particles, state)
+        # warm_flag: WARM_A, WARM_B (converged warm starts), WARM_APART (apart at the last evaluation); the warm
+        # starts are stored as directions (octahedral, 8 bytes): the solve projects its start radially onto the
+        # surface anyway
+        wf = int(contacts.warm_flag[p])
+        # B's body frame -> A's body frame, formed before A's solve so that RA and D need not stay live
+        # through it (registers: bench/cuda_codegen.py)
+        M2 = wp.transpose(M)
+        t2 = wp.transpose(RA) * D
+        ya, ca, ita, fa_, fba = deepest(vec3(oct_decode(contacts.warm_a[p])), wf & 1, sA, eA, rA, sB, eB, rB, M, t)
+        if wp.static(DEFER):
+            if ca == 0:
+                return _no_contact(STATUS_DEFERRED, 0)
+        if fa_ >= scalar(1.0):
+            # A's deepest point lies outside B: the pair is apart whatever B's solve gives (touching needs
+            # N_B(y_A) < 1), so B's solve is skipped (in a dense pack 20-70 % of the filtered pairs are apart, each
+            # costing a solve). warm_b keeps its last solution, still a point of B's surface.
+            contacts.warm_a[p] = oct_encode(wp.vec3(ya))
+            contacts.warm_flag[p] = wp.int8(ca | (wf & WARM_B) | WARM_APART)
+            if fba > 0:
+                wp.atomic_add(contacts.stats, STAT_FALLBACKS, 1)
+            return _no_contact(STATUS_NONE, (FLAG_FALLBACK * fba) | (ita << INFO_ITER_SHIFT))
+        wb = vec3(oct_decode(contacts.warm_b[p]))
+        yb, cb, itb, fb_, fbb = deepest(wb, (wf >> 1) & 1, sB, eB, rB, sA, eA, rA, M2, t2)
+        if wp.static(DEFER):
+            if cb == 0:
+                return _no_contact(STATUS_DEFERRED, 0)
+        # A's warm start is stored only now: a deferred pair must find its slot as it was
+        contacts.warm_a[p] = oct_encode(wp.vec3(ya))
+        contacts.warm_b[p] = oct_encode(wp.vec3(yb))
+        # the pair's data again for the geometry, read after the stores above (which the compiler must assume
+        # may alias them), so that it is reloaded rather than kept in registers through both solves (on sm_90
+        # 146 instead of 167 registers for the direct-solve kernel; the same values)
+        XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t = setup(p, pairs, particles, state)
+        conv = ca * cb
+        n, pa, pb, delta, gA, HA, gB, HB = points(ya, yb, XA, XB, sA, sB, eA, eB, RA, RB)
+        fl = int(0)
+        if fba + fbb > 0:
+            fl = FLAG_FALLBACK
+            wp.atomic_add(contacts.stats, STAT_FALLBACKS, 1)
+        touching = fa_ < scalar(1.0) and delta > scalar(0.0)
+        apart = WARM_APART
+        if touching:
+            apart = 0
+        contacts.warm_flag[p] = wp.int8(ca | (cb << 1) | apart)
+        if wp.static(COMMON):
+            if touching:
+                n, pa, pb, delta, gA, HA, gB, HB, cc = refine(
+                    n, pa, pb, delta, gA, HA, gB, HB, XA, D, sA, sB, eA, eB, rA, rB, RA, RB
+                )
+                if cc == 0:
+                    fl = fl | FLAG_CN_UNCONVERGED
+                    wp.atomic_add(contacts.stats, STAT_CN_UNCONVERGED, 1)
+        if conv == 0 and touching:
+            # a failure matters only where the result is used as a contact; an unconverged solve of a separated
+            # pair is continued from its warm start next step
+            fl = fl | FLAG_FAILED
+            wp.atomic_add(contacts.stats, STAT_FAILURES, 1)
+        inf = fl | ((ita + itb) << INFO_ITER_SHIFT)
+        rr = curvature_radii(gA, HA, gB, HB)
+        # outputs: rounded to float32 once (identities in float32)
+        st = STATUS_NONE
+        ov = float(wp.min(delta, scalar(0.0)))
+        if touching:
+            st = STATUS_CONTACT
+            ov = float(delta)
+        return st, wp.vec3(n), ov, wp.vec3(pa), wp.vec3(pb), rr, inf
 
     return solve
 
 
-def _make_deepest(spec, general, settings: NarrowphaseSettings, fallback: bool = True):
-    """Device function ``deepest``: the direct solve from the better start, then (with ``fallback``) the homotopy
-    where it failed. Without ``fallback`` a failed direct solve is returned as such (``converged`` 0, ``fallback``
-    0): the caller defers the pair to a pass that runs it with the fallback (``make_pair_stages``)."""
-    T = spec.types
-    scalar, vec3, vec2, mat33 = T.scalar, T.vec3, T.vec2, T.mat33
-    h = _helpers(T)
-    _finite3, _lerp_shape = h.finite3, h.lerp_shape
-    solve_spec = _make_solver(spec, spec)
-    solve_gen = _make_solver(general, general) if fallback else None
-    FALLBACK = bool(fallback)
-    MAX_IT = int(settings.max_iter)
-    STAGES = int(settings.stages)
-    STAGE_IT = int(settings.stage_iter)
-    TOL = float(settings.tol)
-    TOL_STALL = float(settings.tol_stall)
+def _make_sphere_geometry(T: Types):
+    """Device function ``spheres(p, pairs, particles, state)``: the closed-form geometry of two spheres (see
+    :func:`make_pair_geometry`), in the precision ``T``, with its outputs."""
+    scalar, vec3 = T.scalar, T.vec3
 
     @wp.func
-    def deepest(
-        yw: vec3,
-        wflag: int,
-        abcA: vec3,
-        mnA: vec2,
-        rA: scalar,
-        abcB: vec3,
-        mnB: vec2,
-        rB: scalar,
-        M: mat33,
-        t: vec3,
-    ):
-        """Deepest point of A in B in A's body frame. Returns (y, converged, iterations, N_B(y), fallback)."""
-        c = -(wp.transpose(M) * t)  # B's centre in A's body frame
-        if wp.length(c) < scalar(1.0e-6) * rA:
-            # coincident centres: any direction (the pair is flagged if it fails)
-            c = vec3(scalar(0.0), scalar(0.0), rA)
-        y0 = c / spec.gauge(c, abcA, mnA)
-        if wflag != 0:
-            # warm start if it is deeper than the centre-line point (MFiX keeps the better of the two guesses)
-            yw1 = yw / spec.gauge(yw, abcA, mnA)
-            if spec.gauge(M * yw1 + t, abcB, mnB) < spec.gauge(M * y0 + t, abcB, mnB):
-                y0 = yw1
-        y, conv, it, fy = solve_spec(
-            y0, abcA, mnA, abcB, mnB, M, t, MAX_IT, wp.static(scalar(TOL)), wp.static(scalar(TOL_STALL))
-        )
-        fb = int(0)
-        if wp.static(FALLBACK):
-            if conv == 0:
-                # homotopy from the volume-equivalent spheres, whose deepest point is on the centre line
-                fb = 1
-                yh = wp.normalize(c) * rA
-                k = int(0)
-                while k < STAGES:  # a dynamic loop: unrolling would inline the solver once per stage
-                    # the stage count as a codegen constant: in Warp 1.19, float64(<int closure constant>) inside this
-                    # loop retyped the constant, and the comparison with STAGES - 1 below failed to compile
-                    s = scalar(k + 1) / wp.static(scalar(STAGES))
-                    abcA_k, mnA_k = _lerp_shape(abcA, mnA, rA, s)
-                    abcB_k, mnB_k = _lerp_shape(abcB, mnB, rB, s)
-                    nit = STAGE_IT
-                    if k == STAGES - 1:
-                        nit = MAX_IT
-                    tol_k = wp.static(scalar(TOL))
-                    yh, ck, itk, fk = solve_gen(
-                        yh, abcA_k, mnA_k, abcB_k, mnB_k, M, t, nit, tol_k, wp.static(scalar(TOL_STALL))
-                    )
-                    it = it + itk
-                    conv = ck
-                    k = k + 1
-                fyh = general.gauge(M * yh + t, abcB, mnB)
-                if conv == 1 or fyh < fy:
-                    y = yh
-                    fy = fyh
-        if _finite3(y) == 0 or not wp.isfinite(fy):
-            y = y0
-            fy = spec.gauge(M * y + t, abcB, mnB)
-            conv = 0
-        return y, conv, it, fy, fb
+    def spheres(p: int, pairs: Pairs, particles: Particles, state: ParticleState):
+        i = pairs.pair_i[p]
+        j = pairs.pair_j[p]
+        xa = state.x[i]
+        xb = state.x[j]
+        if wp.length(xb - xa) >= particles.bounding_radius[i] + particles.bounding_radius[j]:
+            return _no_contact(STATUS_NONE, 0)
+        # two spheres: the deepest points lie on the centre line (closed form, in the solve's precision)
+        SD = vec3(xb) - vec3(xa)
+        dist = wp.length(SD)
+        sn = vec3(scalar(0.0), scalar(0.0), scalar(1.0))  # coincident centres: any direction will do
+        if dist > scalar(0.0):
+            sn = SD / dist
+        ra = scalar(particles.semi_axes[i][0])
+        rb = scalar(particles.semi_axes[j][0])
+        sdelta = ra + rb - dist
+        if sdelta <= scalar(0.0):
+            return _no_contact(STATUS_NONE, 0)
+        spa = vec3(xa) + sn * ra
+        spb = vec3(xb) - sn * rb
+        srr = wp.vec2(float(ra), float(rb))
+        return STATUS_CONTACT, wp.vec3(sn), float(sdelta), wp.vec3(spa), wp.vec3(spb), srr, int(0)
 
-    return deepest
-
-
-def _make_common_normal(spec, settings: NarrowphaseSettings):
-    """Newton refinement of a touching pair's contact geometry to the common normal (module docstring)."""
-    T = spec.types
-    scalar, vec3, vec2, mat33 = T.scalar, T.vec3, T.vec2, T.mat33
-    h = _helpers(T)
-    _tangent_basis, _finite3 = h.tangent_basis, h.finite3
-    MAX_IT = int(settings.common_normal_iter)
-    TOL = float(settings.common_normal_tol)
-    FLOOR = _POINT_RESOLUTION[T.name]
-    RES = _RESOLUTION[T.name]
-
-    @wp.func
-    def _witness(ya: vec3, abcA: vec3, mnA: vec2, abcB: vec3, mnB: vec2, RA: mat33, RB: mat33, D: vec3):
-        """For a point ``ya`` of A's surface (A's body frame): A's outward unit normal there (body ``nuA`` and
-        world ``n``), B's support point ``zb`` in direction ``-n`` (B's body frame) and ``r = p_A - p_B`` (world,
-        relative to A's centre: no large coordinates)."""
-        NA, gA = spec.gauge_grad(ya, abcA, mnA)
-        nuA = wp.normalize(gA)
-        n = RA * nuA
-        zb = spec.support(-(wp.transpose(RB) * n), abcB, mnB)
-        r = RA * ya - (D + RB * zb)
-        return nuA, n, zb, r
-
-    @wp.func
-    def common_normal(
-        ya0: vec3, abcA: vec3, mnA: vec2, abcB: vec3, mnB: vec2, rA: scalar, rB: scalar, RA: mat33, RB: mat33, D: vec3
-    ):
-        """Point ``ya`` of A's surface (A's body frame) whose outward normal ``n`` is anti-parallel to B's at B's
-        support point ``zb`` in direction ``-n`` and parallel to ``p_A - p_B``: a stationary direction of the
-        separation ``o(n) = h_A(n) + h_B(-n) - n . d`` (whose gradient on the sphere is the tangential offset
-        ``r_t`` of ``p_A - p_B``), from the deepest point ``ya0``. Newton on A's surface in A's tangent plane: a
-        step ``s`` moves ``p_A`` by ``s``, turns ``n`` by ``S_A s`` (A's shape operator) and so moves ``p_B`` by
-        ``-C_B^-1 S_A s`` (``C_B``: B's shape operator), so ``r_t`` changes by ``(I + C_B^-1 S_A - delta S_A) s``;
-        the step solves that system multiplied through by ``C_B`` (no inverse of a flat face's vanishing
-        curvature), within a trust radius, with backtracking on ``|r_t|``. Converged when ``|r_t|`` is below
-        ``tol delta`` plus the precision's floor, or when the overlap is: the first-order change of o that the
-        step predicts, ``r_t . S_A s``, is below ``1e-3 tol delta`` (contacts of two nearly flat faces, where the
-        witness points are ill-determined, the overlap and normal are not). Returns ``(ya, zb, n, r, converged)``."""
-        ya = ya0
-        nuA, n, zb, r = _witness(ya, abcA, mnA, abcB, mnB, RA, RB, D)
-        amin = wp.min(abcA[0], wp.min(abcA[1], abcA[2]))
-        trust = scalar(0.25) * amin
-        floor = wp.static(scalar(FLOOR)) * (rA + rB)
-        conv = int(0)
-        it = int(0)
-        done = int(0)
-        while done == 0:
-            t1, t2 = _tangent_basis(nuA)
-            u1 = RA * t1
-            u2 = RA * t2
-            r1 = wp.dot(r, u1)
-            r2 = wp.dot(r, u2)
-            rt = wp.sqrt(r1 * r1 + r2 * r2)
-            delta = wp.dot(r, n)
-            if rt <= wp.static(scalar(TOL)) * wp.abs(delta) + floor:
-                conv = 1
-                done = 1
-            elif it >= MAX_IT:
-                done = 1
-            else:
-                NA, gA, HA = spec.gauge_hess(ya, abcA, mnA)
-                NB, gB, HB = spec.gauge_hess(zb, abcB, mnB)
-                iA = scalar(1.0) / wp.length(gA)
-                iB = scalar(1.0) / wp.length(gB)
-                v1 = wp.transpose(RB) * u1
-                v2 = wp.transpose(RB) * u2
-                # shape operators in the tangent basis (u1, u2) of the common tangent plane [1/m]
-                a11 = wp.dot(t1, HA * t1) * iA
-                a12 = wp.dot(t1, HA * t2) * iA
-                a22 = wp.dot(t2, HA * t2) * iA
-                b11 = wp.dot(v1, HB * v1) * iB
-                b12 = wp.dot(v1, HB * v2) * iB
-                b22 = wp.dot(v2, HB * v2) * iB
-                # J = C_B + S_A - delta C_B S_A, rhs = -C_B r_t
-                j11 = b11 + a11 - delta * (b11 * a11 + b12 * a12)
-                j12 = b12 + a12 - delta * (b11 * a12 + b12 * a22)
-                j21 = b12 + a12 - delta * (b12 * a11 + b22 * a12)
-                j22 = b22 + a22 - delta * (b12 * a12 + b22 * a22)
-                c1 = -(b11 * r1 + b12 * r2)
-                c2 = -(b12 * r1 + b22 * r2)
-                det = j11 * j22 - j12 * j21
-                scale = wp.abs(j11) + wp.abs(j12) + wp.abs(j21) + wp.abs(j22)
-                if wp.abs(det) <= scalar(1.0e-12) * scale * scale or not wp.isfinite(det):
-                    done = 1  # both surfaces flat here: the witness points are indeterminate
-                else:
-                    s1 = (j22 * c1 - j12 * c2) / det
-                    s2 = (j11 * c2 - j21 * c1) / det
-                    # first-order change of o along the step (its gradient r_t times the normal's turn S_A s)
-                    do = r1 * (a11 * s1 + a12 * s2) + r2 * (a12 * s1 + a22 * s2)
-                    if wp.abs(do) <= wp.static(scalar(1.0e-3 * TOL)) * wp.abs(delta):
-                        conv = 1
-                        done = 1
-                    if do > scalar(0.0):
-                        # towards a saddle of o (deep overlaps of blocky bodies): go the other way, downhill
-                        s1 = -s1
-                        s2 = -s2
-                        do = -do
-                    sn = wp.sqrt(s1 * s1 + s2 * s2)
-                    if sn > trust:
-                        s1 = s1 * trust / sn
-                        s2 = s2 * trust / sn
-                        do = do * trust / sn
-                    # round-off of o, a small difference of terms of the bodies' size
-                    ores = wp.static(scalar(8.0 * RES)) * (wp.length(RA * ya) + wp.length(D) + wp.length(zb))
-                    alpha = scalar(1.0)
-                    k = int(0)
-                    accepted = int(0)
-                    while k < 8 and accepted == 0 and done == 0:
-                        yt = ya + (t1 * s1 + t2 * s2) * alpha
-                        yt = yt / spec.gauge(yt, abcA, mnA)
-                        nut, nt, zbt, rtv = _witness(yt, abcA, mnA, abcB, mnB, RA, RB, D)
-                        tr_ = rtv - nt * wp.dot(rtv, nt)
-                        # Armijo on o itself (the search never raises the overlap above its start), and the offset
-                        # must shrink: a stationary point is sought, not the minimum along a flat face
-                        ot = wp.dot(rtv, nt)
-                        if (
-                            _finite3(rtv) == 1
-                            and ot <= delta + scalar(1.0e-4) * alpha * do + ores
-                            and wp.length(tr_) < rt
-                        ):
-                            accepted = 1
-                            ya = yt
-                            nuA = nut
-                            n = nt
-                            zb = zbt
-                            r = rtv
-                        else:
-                            alpha = alpha * scalar(0.5)
-                        k = k + 1
-                    if accepted == 0:
-                        done = 1
-                    it = it + 1
-        return ya, zb, n, r, conv
-
-    return common_normal
-
-
-_STAGES: dict = {}
-_GEOMETRY: dict = {}
-_KERNELS: dict = {}
+    return spheres
 
 
 def make_pair_geometry(
@@ -562,12 +433,13 @@ def make_pair_geometry(
     precision: str = "float32",
     spheres: bool = False,
 ):
-    """Device function ``pair_geometry(p, ...)`` for one exponent class and precision: the contact geometry of
-    pair-list slot ``p`` (bounding-sphere and box filters, the separating-axis cull, both deepest-point solves,
-    normal, overlap, curvature radii), updating the slot's warm start and the failure/fallback counters. Shared by
-    the narrow-phase kernel (which stores every output) and the fused contact kernel (``contact_step.py``, which
-    uses them at once). It is the prefilter (filters and cull) followed by the solve, the two halves that
-    ``make_pair_stages`` returns for the compacted contact stage.
+    """Device function ``pair_geometry(p, pairs, particles, state, contacts)`` (the bundles of ``bundles.py``) for
+    one exponent class and precision: the contact geometry of pair-list slot ``p`` (bounding-sphere and box
+    filters, the separating-axis cull, both deepest-point solves, normal, overlap, curvature radii), updating the
+    slot's warm start and the failure/fallback counters in ``contacts``. Shared by the narrow-phase kernel (which
+    stores every output) and the fused contact kernel (``contact_step.py``, which uses them at once). It is the
+    prefilter (filters and cull) followed by the solve, the two halves that ``make_pair_stages`` returns for the
+    compacted contact stage.
 
     With ``spheres`` (every particle a sphere: ``a = b = c``, ``m = n = 2``; ``Model.all_spheres``) the geometry
     is the closed form the deepest-point method converges to for two spheres: ``n = (x_B - x_A)/|x_B - x_A|``,
@@ -586,286 +458,23 @@ def make_pair_geometry(
     T = precision_types(precision)
     spec = shape_funcs(exponents, precision)
     general = shape_funcs(None, precision)
-    deepest = _make_deepest(spec, general, settings)
-    COMMON = bool(settings.common_normal)
-    CULL = bool(settings.separating_axis_cull)
-    common_normal = _make_common_normal(spec, settings) if COMMON else None
-    _finite3 = _helpers(T).finite3
-    scalar, vec2, vec3, quat = T.scalar, T.vec2, T.vec3, T.quat
-    WIDE = precision != "float32"
+    frames, setup = _make_setup(T)
+    refine = make_common_normal_geometry(spec, settings) if settings.common_normal else None
+    prefilter = _make_prefilter(spec, frames, settings.separating_axis_cull)
+    solve = _make_solve(spec, setup, make_deepest(spec, general, settings), refine, False)
+    solve_direct = _make_solve(spec, setup, make_deepest(spec, general, settings, fallback=False), refine, True)
+    sphere_geometry = _make_sphere_geometry(T)
 
     @wp.func
-    def _setup(
-        p: int,
-        pair_i: wp.array(dtype=wp.int32),
-        pair_j: wp.array(dtype=wp.int32),
-        x: wp.array(dtype=wp.vec3),
-        q: wp.array(dtype=wp.quat),
-        semi_axes: wp.array(dtype=wp.vec3),
-        exponents_: wp.array(dtype=wp.vec2),
-        equivalent_radius: wp.array(dtype=float),
-    ):
-        """The pair's data in the solve's precision, and the frames (A's body frame -> B's: z = M y + t)."""
-        i = pair_i[p]
-        j = pair_j[p]
-        qa = q[i]
-        qb = q[j]
-        # the solve's precision: the conversions below are identities in float32, widenings in float64
-        qA = quat(qa)
-        qB = quat(qb)
-        if wp.static(WIDE):
-            # a float32 unit quaternion is unit only to ~1e-7, and quat_to_matrix assumes |q| = 1
-            qA = wp.normalize(qA)
-            qB = wp.normalize(qB)
-        XA = vec3(x[i])
-        XB = vec3(x[j])
-        D = XB - XA
-        sA = vec3(semi_axes[i])
-        sB = vec3(semi_axes[j])
-        eA = vec2(exponents_[i])
-        eB = vec2(exponents_[j])
-        rA = scalar(equivalent_radius[i])
-        rB = scalar(equivalent_radius[j])
-        RA = wp.quat_to_matrix(qA)
-        RB = wp.quat_to_matrix(qB)
-        # A's body frame -> B's body frame: z = M y + t
-        M = wp.transpose(RB) * RA
-        t = -(wp.transpose(RB) * D)
-        return XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t
-
-    @wp.func
-    def prefilter(
-        p: int,
-        pair_i: wp.array(dtype=wp.int32),
-        pair_j: wp.array(dtype=wp.int32),
-        x: wp.array(dtype=wp.vec3),
-        q: wp.array(dtype=wp.quat),
-        semi_axes: wp.array(dtype=wp.vec3),
-        exponents_: wp.array(dtype=wp.vec2),
-        bounding_radius: wp.array(dtype=float),
-        equivalent_radius: wp.array(dtype=float),
-        warm_a: wp.array(dtype=wp.vec2),
-        warm_flag: wp.array(dtype=wp.int8),
-    ) -> int:
-        """PREFILTER_PENDING if the pair needs the solves, PREFILTER_FILTERED if the bounding-sphere or box filter
-        rejects it, PREFILTER_CULLED if the separating-axis cull proves it apart. Reads only."""
-        i = pair_i[p]
-        j = pair_j[p]
-        xa = x[i]
-        xb = x[j]
-        if wp.length(xb - xa) >= bounding_radius[i] + bounding_radius[j]:
-            return PREFILTER_FILTERED
-        if obb_overlap(xa, q[i], semi_axes[i], xb, q[j], semi_axes[j]) == 0:
-            return PREFILTER_FILTERED
-        if wp.static(CULL):
-            wf = int(warm_flag[p])
-            if (wf & (WARM_A | WARM_APART)) == (WARM_A | WARM_APART):
-                XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t = _setup(
-                    p, pair_i, pair_j, x, q, semi_axes, exponents_, equivalent_radius
-                )
-                # separating axis n = A's outward normal at its stored deepest point (the direction in which A
-                # came closest to B at the last solve). By the separating-axis theorem the convex bodies are
-                # apart if o(n) = h_A(n) + h_B(-n) - n . (x_B - x_A) < 0 (h: support functions, exact for any
-                # unit n). grad N_A is degree-0 homogeneous, so it is the same at the stored direction as at the
-                # surface point in it, and by Euler's relation (y . grad N_A = N_A = 1 there) h_A(n) =
-                # 1 / |grad N_A|. The direction is scaled to A's size first so that powers of it stay in range.
-                yw = vec3(oct_decode(warm_a[p])) * rA
-                Nw, gw = spec.gauge_grad(yw, sA, eA)
-                glen = wp.length(gw)
-                nA = gw / glen
-                nB = -(M * nA)  # -n in B's body frame
-                sep = scalar(1.0) / glen + wp.dot(nB, spec.support(nB, sB, eB)) - wp.dot(RA * nA, D)
-                if sep < -wp.static(scalar(CULL_MARGIN)) * (rA + rB):
-                    # still apart: no solve; the warm start and its flags are kept for the next step
-                    return PREFILTER_CULLED
-        return PREFILTER_PENDING
-
-    def _make_solve(deepest, DEFER: bool):
-        """``solve``; with ``DEFER`` (the direct solves only, ``deepest`` built without the fallback) a pair whose
-        direct solve fails returns ``STATUS_DEFERRED`` having written nothing, its warm starts included, so that
-        the pass that then runs it with the fallback starts from the same data as the one-pass stage does."""
-
-        @wp.func
-        def solve(
-            p: int,
-            pair_i: wp.array(dtype=wp.int32),
-            pair_j: wp.array(dtype=wp.int32),
-            x: wp.array(dtype=wp.vec3),
-            q: wp.array(dtype=wp.quat),
-            semi_axes: wp.array(dtype=wp.vec3),
-            exponents_: wp.array(dtype=wp.vec2),
-            bounding_radius: wp.array(dtype=float),
-            equivalent_radius: wp.array(dtype=float),
-            warm_a: wp.array(dtype=wp.vec2),
-            warm_b: wp.array(dtype=wp.vec2),
-            warm_flag: wp.array(dtype=wp.int8),
-            stats: wp.array(dtype=wp.int32),
-        ):
-            """Both deepest-point solves and the geometry of a pair the prefilter passed (see make_pair_geometry)."""
-            zero3 = wp.vec3(0.0)
-            XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t = _setup(
-                p, pair_i, pair_j, x, q, semi_axes, exponents_, equivalent_radius
-            )
-            # warm_flag: WARM_A, WARM_B (converged warm starts), WARM_APART (apart at the last evaluation); the warm
-            # starts are stored as directions (octahedral, 8 bytes): the solve projects its start radially onto the
-            # surface anyway
-            wf = int(warm_flag[p])
-            # B's body frame -> A's body frame, formed before A's solve so that RA and D need not stay live
-            # through it (registers: bench/cuda_codegen.py)
-            M2 = wp.transpose(M)
-            t2 = wp.transpose(RA) * D
-            ya, ca, ita, fa_, fba = deepest(vec3(oct_decode(warm_a[p])), wf & 1, sA, eA, rA, sB, eB, rB, M, t)
-            if wp.static(DEFER):
-                if ca == 0:
-                    return STATUS_DEFERRED, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
-            if fa_ >= scalar(1.0):
-                # A's deepest point lies outside B: the pair is apart whatever B's solve gives (touching needs
-                # N_B(y_A) < 1), so B's solve is skipped (in a dense pack 20-70 % of the filtered pairs are apart, each
-                # costing a solve). warm_b keeps its last solution, still a point of B's surface.
-                warm_a[p] = oct_encode(wp.vec3(ya))
-                warm_flag[p] = wp.int8(ca | (wf & WARM_B) | WARM_APART)
-                if fba > 0:
-                    wp.atomic_add(stats, STAT_FALLBACKS, 1)
-                inf0 = (FLAG_FALLBACK * fba) | (ita << INFO_ITER_SHIFT)
-                return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), inf0
-            yb, cb, itb, fb_, fbb = deepest(vec3(oct_decode(warm_b[p])), (wf >> 1) & 1, sB, eB, rB, sA, eA, rA, M2, t2)
-            if wp.static(DEFER):
-                if cb == 0:
-                    return STATUS_DEFERRED, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
-            # A's warm start is stored only now: a deferred pair must find its slot as it was
-            warm_a[p] = oct_encode(wp.vec3(ya))
-            warm_b[p] = oct_encode(wp.vec3(yb))
-            # the pair's data again for the geometry, read after the stores above (which the compiler must assume
-            # may alias them), so that it is reloaded rather than kept in registers through both solves (on sm_90
-            # 146 instead of 167 registers for the direct-solve kernel; the same values)
-            XA, XB, D, sA, sB, eA, eB, rA, rB, RA, RB, M, t = _setup(
-                p, pair_i, pair_j, x, q, semi_axes, exponents_, equivalent_radius
-            )
-            conv = ca * cb
-            NA, gA, HA = spec.gauge_hess(ya, sA, eA)
-            NB, gB, HB = spec.gauge_hess(yb, sB, eB)
-            na = RA * wp.normalize(gA)
-            nb = RB * wp.normalize(gB)
-            n = wp.normalize(na - nb)
-            pa = XA + RA * ya
-            pb = XB + RB * yb
-            delta = wp.dot(pa - pb, n)
-            fl = int(0)
-            if fba + fbb > 0:
-                fl = FLAG_FALLBACK
-                wp.atomic_add(stats, STAT_FALLBACKS, 1)
-            touching = fa_ < scalar(1.0) and delta > scalar(0.0)
-            apart = WARM_APART
-            if touching:
-                apart = 0
-            warm_flag[p] = wp.int8(ca | (cb << 1) | apart)
-            if wp.static(COMMON):
-                if touching:
-                    # start at A's support point in the deepest points' normal: the search then starts at the
-                    # separation o(n) along that normal and only goes downhill from it
-                    ys = spec.support(wp.transpose(RA) * n, sA, eA)
-                    yc, zc, nc, rc, cc = common_normal(ys, sA, eA, sB, eB, rA, rB, RA, RB, D)
-                    dc = wp.dot(rc, nc)
-                    if dc > scalar(0.0) and _finite3(rc) == 1:
-                        # the common-normal geometry: p_A - p_B = delta n (to the tolerance), so the midpoint
-                        # force's line of action passes through both witness points. An unconverged refinement's
-                        # last iterate is kept too: its separation is no larger than along the deepest points' normal
-                        # (the line search only accepts decreases of o and of the offset), and switching geometries
-                        # between steps would make delta jump.
-                        n = nc
-                        pa = XA + RA * yc
-                        pb = pa - rc
-                        delta = dc
-                        # the curvature radii at the new points
-                        NA, gA, HA = spec.gauge_hess(yc, sA, eA)
-                        NB, gB, HB = spec.gauge_hess(zc, sB, eB)
-                    if cc == 0:
-                        fl = fl | FLAG_CN_UNCONVERGED
-                        wp.atomic_add(stats, STAT_CN_UNCONVERGED, 1)
-            if conv == 0 and touching:
-                # a failure matters only where the result is used as a contact; an unconverged solve of a separated
-                # pair is continued from its warm start next step
-                fl = fl | FLAG_FAILED
-                wp.atomic_add(stats, STAT_FAILURES, 1)
-            inf = fl | ((ita + itb) << INFO_ITER_SHIFT)
-            ka = wp.abs(spec.mean_curvature(gA, HA))
-            kb = wp.abs(spec.mean_curvature(gB, HB))
-            tiny = scalar(1.0e-30)
-            rr = wp.vec2(float(scalar(1.0) / wp.max(ka, tiny)), float(scalar(1.0) / wp.max(kb, tiny)))
-            # outputs: rounded to float32 once (identities in float32)
-            st = STATUS_NONE
-            ov = float(wp.min(delta, scalar(0.0)))
-            if touching:
-                st = STATUS_CONTACT
-                ov = float(delta)
-            return st, wp.vec3(n), ov, wp.vec3(pa), wp.vec3(pb), rr, inf
-
-        return solve
-
-    solve = _make_solve(deepest, False)
-    solve_direct = _make_solve(_make_deepest(spec, general, settings, fallback=False), True)
-
-    @wp.func
-    def pair_geometry(
-        p: int,
-        pair_i: wp.array(dtype=wp.int32),
-        pair_j: wp.array(dtype=wp.int32),
-        x: wp.array(dtype=wp.vec3),
-        q: wp.array(dtype=wp.quat),
-        semi_axes: wp.array(dtype=wp.vec3),
-        exponents_: wp.array(dtype=wp.vec2),
-        bounding_radius: wp.array(dtype=float),
-        equivalent_radius: wp.array(dtype=float),
-        warm_a: wp.array(dtype=wp.vec2),
-        warm_b: wp.array(dtype=wp.vec2),
-        warm_flag: wp.array(dtype=wp.int8),
-        stats: wp.array(dtype=wp.int32),
-    ):
-        zero3 = wp.vec3(0.0)
+    def pair_geometry(p: int, pairs: Pairs, particles: Particles, state: ParticleState, contacts: PairContacts):
         if wp.static(SPHERES):
-            i = pair_i[p]
-            j = pair_j[p]
-            xa = x[i]
-            xb = x[j]
-            if wp.length(xb - xa) >= bounding_radius[i] + bounding_radius[j]:
-                return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
-            # two spheres: the deepest points lie on the centre line (closed form, in the solve's precision)
-            SD = vec3(xb) - vec3(xa)
-            dist = wp.length(SD)
-            sn = vec3(scalar(0.0), scalar(0.0), scalar(1.0))  # coincident centres: any direction will do
-            if dist > scalar(0.0):
-                sn = SD / dist
-            ra = scalar(semi_axes[i][0])
-            rb = scalar(semi_axes[j][0])
-            sdelta = ra + rb - dist
-            if sdelta <= scalar(0.0):
-                return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
-            spa = vec3(xa) + sn * ra
-            spb = vec3(xb) - sn * rb
-            srr = wp.vec2(float(ra), float(rb))
-            return STATUS_CONTACT, wp.vec3(sn), float(sdelta), wp.vec3(spa), wp.vec3(spb), srr, int(0)
-        code = prefilter(
-            p, pair_i, pair_j, x, q, semi_axes, exponents_, bounding_radius, equivalent_radius, warm_a, warm_flag
-        )
+            return sphere_geometry(p, pairs, particles, state)
+        code = prefilter(p, pairs, particles, state, contacts)
         if code == PREFILTER_FILTERED:
-            return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), int(0)
+            return _no_contact(STATUS_NONE, 0)
         if code == PREFILTER_CULLED:
-            return STATUS_NONE, zero3, float(0.0), zero3, zero3, wp.vec2(0.0), FLAG_CULLED
-        return solve(
-            p,
-            pair_i,
-            pair_j,
-            x,
-            q,
-            semi_axes,
-            exponents_,
-            bounding_radius,
-            equivalent_radius,
-            warm_a,
-            warm_b,
-            warm_flag,
-            stats,
-        )
+            return _no_contact(STATUS_NONE, FLAG_CULLED)
+        return solve(p, pairs, particles, state, contacts)
 
     _GEOMETRY[key] = pair_geometry
     _STAGES[key] = (prefilter, solve, solve_direct)
@@ -879,18 +488,17 @@ def make_pair_stages(
 ):
     """The two halves of :func:`make_pair_geometry`'s function (not for the closed-form spheres), for the compacted
     contact stage (``contact_step.py``), and the second half without the fallback: ``(prefilter, solve,
-    solve_direct)``.
+    solve_direct)``, each taking ``(p, pairs, particles, state, contacts)``.
 
-    * ``prefilter(p, pair_i, pair_j, x, q, semi_axes, exponents, bounding_radius, equivalent_radius, warm_a,
-      warm_flag) -> int``: ``PREFILTER_PENDING``, ``_FILTERED`` or ``_CULLED``; reads only.
-    * ``solve(p, <pair_geometry's arguments>)``: the solves and geometry of a pair the prefilter passed, with
-      ``pair_geometry``'s outputs. ``pair_geometry`` is exactly ``prefilter``, then ``solve``.
+    * ``prefilter(...) -> int``: ``PREFILTER_PENDING``, ``_FILTERED`` or ``_CULLED``; reads only.
+    * ``solve(...)``: the solves and geometry of a pair the prefilter passed, with ``pair_geometry``'s outputs.
+      ``pair_geometry`` is exactly ``prefilter``, then ``solve``.
     * ``solve_direct``: ``solve`` with the direct (warm or centre-line) solves only. Where one of them fails it
       returns status ``STATUS_DEFERRED`` and writes nothing (its warm starts included); ``solve`` run afterwards
       on that slot then gives exactly what it gives in one pass. Elsewhere the two agree: the fallback runs only
       where a direct solve failed. The homotopy fallback holds a second solver (general exponents) inline, which
       the GPU compiler allocates registers for in every thread even though few pairs need it (ptxas, sm_90,
-      float32: 237-255 registers per thread with it, 144-176 without; ``bench/cuda_codegen.py``)."""
+      float32: 229-255 registers per thread with it, 142-168 without; ``bench/cuda_codegen.py``)."""
     settings = settings or NarrowphaseSettings()
     make_pair_geometry(exponents, settings, precision, False)
     return _STAGES[(exponents, settings, precision, False)]
@@ -904,8 +512,8 @@ def make_narrowphase_kernel(
 ):
     """Kernel for one exponent class (``None``: mixed exponents read per particle), solving in ``precision``
     (``"float32"`` or ``"float64"``; the arrays are float32 either way), storing every output of
-    :func:`make_pair_geometry`'s function (with ``spheres``, its closed form for all-sphere models). Cached per
-    (class, settings, precision, spheres)."""
+    :func:`make_pair_geometry`'s function in ``contacts`` (with ``spheres``, its closed form for all-sphere
+    models). Cached per (class, settings, precision, spheres)."""
     settings = settings or NarrowphaseSettings()
     key = (exponents, settings, precision, bool(spheres))
     if key in _KERNELS:
@@ -913,54 +521,18 @@ def make_narrowphase_kernel(
     geometry = make_pair_geometry(exponents, settings, precision, spheres)
 
     @wp.kernel(enable_backward=False)
-    def narrowphase(
-        pair_i: wp.array(dtype=wp.int32),
-        pair_j: wp.array(dtype=wp.int32),
-        pair_count: wp.array(dtype=wp.int32),
-        x: wp.array(dtype=wp.vec3),
-        q: wp.array(dtype=wp.quat),
-        semi_axes: wp.array(dtype=wp.vec3),
-        exponents_: wp.array(dtype=wp.vec2),
-        bounding_radius: wp.array(dtype=float),
-        equivalent_radius: wp.array(dtype=float),
-        warm_a: wp.array(dtype=wp.vec2),
-        warm_b: wp.array(dtype=wp.vec2),
-        warm_flag: wp.array(dtype=wp.int8),
-        # outputs
-        status: wp.array(dtype=wp.int8),
-        normal: wp.array(dtype=wp.vec3),
-        overlap: wp.array(dtype=float),
-        point_a: wp.array(dtype=wp.vec3),
-        point_b: wp.array(dtype=wp.vec3),
-        radii: wp.array(dtype=wp.vec2),
-        info: wp.array(dtype=wp.int32),
-        stats: wp.array(dtype=wp.int32),
-    ):
+    def narrowphase(pairs: Pairs, particles: Particles, state: ParticleState, contacts: PairContacts):
         p = wp.tid()
-        if p >= wp.min(pair_count[0], pair_i.shape[0]):
+        if p >= wp.min(pairs.pair_count[0], pairs.pair_i.shape[0]):
             return
-        st, n, ov, pa, pb, rr, inf = geometry(
-            p,
-            pair_i,
-            pair_j,
-            x,
-            q,
-            semi_axes,
-            exponents_,
-            bounding_radius,
-            equivalent_radius,
-            warm_a,
-            warm_b,
-            warm_flag,
-            stats,
-        )
-        status[p] = wp.int8(st)
-        overlap[p] = ov
-        info[p] = inf
-        normal[p] = n
-        point_a[p] = pa
-        point_b[p] = pb
-        radii[p] = rr
+        st, n, ov, pa, pb, rr, inf = geometry(p, pairs, particles, state, contacts)
+        contacts.status[p] = wp.int8(st)
+        contacts.overlap[p] = ov
+        contacts.info[p] = inf
+        contacts.normal[p] = n
+        contacts.point_a[p] = pa
+        contacts.point_b[p] = pb
+        contacts.radii[p] = rr
 
     _KERNELS[key] = narrowphase
     return narrowphase
@@ -968,33 +540,15 @@ def make_narrowphase_kernel(
 
 def launch_narrowphase(kernel, model, state, pairs, contacts) -> None:
     """Run the narrow phase over all slots of ``pairs`` (a ``PairList``), writing ``contacts`` (a
-    ``ContactData``). No allocation, no host synchronisation."""
+    ``ContactData`` with its geometry arrays). No allocation, no host synchronisation."""
     wp.launch(
         kernel,
         dim=pairs.capacity,
         inputs=[
-            pairs.pair_i,
-            pairs.pair_j,
-            pairs.pair_count,
-            state.x,
-            state.q,
-            model.semi_axes,
-            model.exponents,
-            model.bounding_radius,
-            model.equivalent_radius,
-            contacts.warm_a,
-            contacts.warm_b,
-            contacts.warm_flag,
-        ],
-        outputs=[
-            contacts.status,
-            contacts.normal,
-            contacts.overlap,
-            contacts.point_a,
-            contacts.point_b,
-            contacts.radii,
-            contacts.info,
-            contacts.stats,
+            bundle(Pairs, pairs),
+            bundle(Particles, model),
+            bundle(ParticleState, state),
+            bundle(PairContacts, contacts),
         ],
         device=model.device,
     )
