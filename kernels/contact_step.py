@@ -115,11 +115,12 @@ _ACTIVE: dict = {}
 ACTIVE_BLOCK_DIM = 128
 
 # Register cap of those kernels where they are specialised for one exponent class in float32 (``Solver``'s
-# ``contact_max_registers="auto"``). Measured on an H100 (session 10, settled 1e6 beds, same bed back to back): 128
-# registers (16 resident warps per SM; ptxas then spills 56-80 B per thread) against the compiler's 146/144 (12
-# warps): the direct-solve kernel 1,560 -> 1,207 us per step for A3-B2, 1,829 -> 1,258 us for A1-B5; 1.10x and
-# 1.23x per step. Mixed exponents (176 uncapped) and the float64 narrow phase (230) would spill more under it and
-# were not measured, so they keep the compiler's choice.
+# ``contact_max_registers="auto"``): 128 registers give 16 resident warps per SM against the compiler's 142-146
+# (12 warps), at the cost of 40-76 B of spills per thread (ptxas, sm_90, bench/results/cuda_codegen_sm90.json).
+# On an H100 (settled 1e6 beds, same bed back to back; bench/NOTES.md, "GPU": the register cap) the cap cut the
+# direct-solve kernel from 1,560 to 1,207 us per step for A3-B2 and from 1,829 to 1,258 us for A1-B5 (1.10x and
+# 1.23x per step). Mixed exponents (168 uncapped) and the float64 narrow phase (232) would spill more under it
+# and are not measured, so they keep the compiler's choice.
 ACTIVE_MAX_REGISTERS = 128
 
 
