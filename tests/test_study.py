@@ -64,6 +64,25 @@ def test_jin2025_expands_to_the_papers_24_cases():
     assert [c.name for c in m.cases] == ["man2021_cubes_tube"] and len(m.tasks()) == 3
 
 
+def test_conservative_studies_change_only_the_contact_model():
+    """The two conservative-model study files (the blocky Jin et al. cases, the Man et al. cubes) against the
+    studies they are compared with: the same cases and seeds' configs except the two keys of the conservative
+    model (common-normal geometry, contact radius kept from the onset), so a difference in the results is the
+    contact model's. Exact comparison: the configs are the same TOML values, no arithmetic."""
+    pairs = [("jin2025_conservative", "jin2025", "_conservative"), ("man2021_conservative", "man2021", "_conservative")]
+    for cons_name, base_name, suffix in pairs:
+        cons = load_study(ROOT / f"configs/study/{cons_name}.toml", "/nonexistent/study")
+        base = load_study(ROOT / f"configs/study/{base_name}.toml", "/nonexistent/study")
+        by = {c.name: c for c in base.cases}
+        assert cons.cases
+        for c in cons.cases:
+            ref = by[c.name.removesuffix(suffix)]
+            assert c.overrides["solver.contact_geometry"] == "common_normal"
+            assert c.overrides["material.curvature_radius_update"] == "onset"
+            rest = {k: v for k, v in c.overrides.items() if k.split(".")[0] not in ("solver", "material")}
+            assert rest == {k: v for k, v in ref.overrides.items() if k.split(".")[0] not in ("solver", "material")}
+
+
 @pytest.mark.parametrize(
     "body, needle",
     [
