@@ -16,6 +16,14 @@
 #   precision: narrow-phase float32 vs float64 against the oracle (bench/precision.py), and throughput with the
 #            float64 narrow phase at N = 1e5 (compare with the float32 figures of "bench")
 #   study  : study cases (CASES, default short A1-B5, the Man et al. tube, tall A1-B2), deposition to rest
+#   ab17   : did the argument bundles (merge e047c84) cost speed? The current code against commit 02cbc78 (the
+#            old package carried as runs/old_code/sqwarp, kernels and configs inside it) on the same settled 1e6
+#            beds of A1-B5, A3-B2, A1-B2: each bed settled once by the current code and kept in $HOME/beds (a
+#            second call reuses it), then timed new, old, new, old; table in ab17.json and ab17.log, then
+#            `sqwarp demo --device cuda` (demo_cuda.log: is it quiet?). Env (defaults): AB_SHAPES, AB_N (1000000),
+#            AB_STEPS (200), AB_DEVICE (cuda:0), AB_SETTLE (15000; A1-B2 6000), AB_ORDER ("new old new old"),
+#            AB_BEDS ($HOME/beds), AB_OLD (runs/old_code), AB_DEMO_DEVICE (cuda; "" skips the demo), BUDGET (540)
+#            Kernel packs for it: bench/prebuild_ab.sh (.gpu/kcache-ab17-new.tar.xz, -old.tar.xz).
 # Kernels built ahead of time (bench/prebuild_cuda.py, on a CPU machine) and carried as .gpu/kcache*.tar.xz are
 # unpacked into the kernel cache first, e.g. for cull, one pack per bench invocation below:
 #   python bench/prebuild_cuda.py --out .gpu/kcache-a3b2.tar.xz -- bench/throughput.py --device cpu --n 300 \
@@ -41,6 +49,88 @@ for k in .gpu/kcache*.tar.xz; do
   [ -f "$k" ] && mkdir -p "$KC" && tar -C "$KC" -xJf "$k" 2>> "$OUT/kcache.log"
 done
 case "$1" in
+  ab17)
+    # the same settled bed (bench/throughput.py --save-bed / --load-bed: particle state, walls and the whole
+    # contact state) timed with the current code and with 02cbc78's, alternating, within BUDGET seconds
+    end=$(( $(date +%s) + ${BUDGET:-540} ))
+    L="$OUT/ab17.log"
+    R="$OUT/ab17_runs"
+    mkdir -p "$R"
+    : > "$L"
+    N=${AB_N:-1000000}
+    DEV=${AB_DEVICE:-cuda:0}
+    BEDS=${AB_BEDS:-$HOME/beds}
+    OLD=$(cd "${AB_OLD:-runs/old_code}" 2>/dev/null && pwd -P)
+    NEW_LABEL=${AB_NEW_LABEL:-$(git rev-parse --short HEAD 2>/dev/null || echo current)}
+    OLD_LABEL=${AB_OLD_LABEL:-$(cat "$OLD/COMMIT" 2>/dev/null || echo 02cbc78)}
+    NEWPP=$PYTHONPATH
+    OLDPP="$OLD${PYTHONPATH:+:$PYTHONPATH}"
+    left() { echo $(( end - $(date +%s) - ${1:-15} )); }  # what is left, less what the table and bundling need
+    # each run's Warp module loads (SQWARP_WARP_VERBOSE: from the carried cache or compiled here) go to the raw log
+    P() {  # P <pythonpath> <what> args...: one bench/throughput.py run within what is left
+      pp=$1; what=$2; shift 2
+      t=$(left)
+      [ $t -le 10 ] && { echo "out of time before: $what" | tee -a "$L"; return 1; }
+      echo "== $what (timeout ${t}s)" >> "$L.raw"
+      SQWARP_WARP_VERBOSE=1 PYTHONPATH=$pp timeout $t python3 bench/throughput.py --device "$DEV" --out "$R" \
+        --snapshot host --lean "$@" > "$L.one" 2>&1
+      rc=$?
+      cat "$L.one" >> "$L.raw"
+      # the result lines start with blanks too (device name right-aligned): drop Warp's banner lines by name
+      grep -v '^Module \|took\|^Warp \|^   CUDA Toolkit\|^   Devices:\|^     "\|^   Kernel cache:\|^     /' "$L.one" \
+        | tee -a "$L"
+      echo "  [$what: rc $rc, modules cached $(grep -c '^Module .*(cached)' "$L.one"), compiled" \
+        "$(grep -c '^Module .*(compiled)' "$L.one")]" | tee -a "$L"
+      return $rc
+    }
+    # the old package must come with its own kernels (sqwarp.kernels is mapped to ./kernels by the editable
+    # install, so an old tree without sqwarp/kernels would run the current kernels); checked outside the root
+    imp=$(cd /tmp && PYTHONPATH=$OLDPP python3 -c "import sqwarp, sqwarp.kernels.contact_step as k, sqwarp.solver as s; print(sqwarp.__file__, k.__file__, s.__file__)" 2>&1 | tail -1)
+    echo "old code ($OLD_LABEL): $imp" | tee -a "$L"
+    case "$imp" in
+      "$OLD"/sqwarp/__init__.py\ "$OLD"/sqwarp/kernels/contact_step.py\ "$OLD"/sqwarp/solver.py) old_ok=1 ;;
+      *) old_ok=0; echo "the old code does not import from $OLD: old runs skipped" | tee -a "$L" ;;
+    esac
+    echo "new code ($NEW_LABEL): $(cd /tmp && PYTHONPATH=$NEWPP python3 -c "import sqwarp, sqwarp.kernels.contact_step as k; print(sqwarp.__file__, k.__file__)" 2>&1 | tail -1)" | tee -a "$L"
+    mkdir -p "$BEDS"
+    for s in ${AB_SHAPES:-A1-B5 A3-B2 A1-B2}; do
+      st=${AB_SETTLE:-$([ "$s" = A1-B2 ] && echo 6000 || echo 15000)}
+      bed="$BEDS/${s}_N${N}_settle${st}.npz"
+      if [ -f "$bed" ]; then
+        echo "$s: reusing $bed" | tee -a "$L"
+      else
+        P "$NEWPP" "settle $s N=$N $st steps (new code)" --n $N --shapes $s --settle-steps $st --steps 0 \
+          --save-bed "$bed" --code-label "$NEW_LABEL" || { echo "$s: no bed" | tee -a "$L"; continue; }
+        [ -f "$bed" ] || { echo "$s: no bed" | tee -a "$L"; continue; }
+      fi
+      kn=0 ko=0  # repeats of each version: tags new_r1, old_r1, new_r2, ...
+      for v in ${AB_ORDER:-new old new old}; do
+        if [ "$v" = old ]; then
+          [ $old_ok = 1 ] || continue
+          ko=$(( ko + 1 ))
+          P "$OLDPP" "$s old ($ko)" --load-bed "$bed" --steps ${AB_STEPS:-200} --tag old_r$ko --code-label "$OLD_LABEL"
+        else
+          kn=$(( kn + 1 ))
+          P "$NEWPP" "$s new ($kn)" --load-bed "$bed" --steps ${AB_STEPS:-200} --tag new_r$kn --code-label "$NEW_LABEL"
+        fi
+      done
+    done
+    rm -f "$L.one"
+    python3 bench/ab_table.py "$R" --json "$OUT/ab17.json" 2>&1 | tee -a "$L"
+    ( cd "$OUT" && tar czf ab17_runs.tgz ab17_runs && rm -rf ab17_runs && gzip -f ab17.log.raw )
+    # is the command line quiet on CUDA (no Warp module-load lines)? stdout and stderr of the demo, in a minute
+    t=$(left 5)
+    if [ -n "${AB_DEMO_DEVICE-cuda}" ] && [ $t -gt 20 ]; then
+      [ $t -gt 60 ] && t=60
+      timeout $t python3 -m sqwarp.cli demo --device "${AB_DEMO_DEVICE-cuda}" --out /tmp/ab17_demo --overwrite \
+        > "$OUT/demo_cuda.log" 2>&1
+      echo "demo: rc $? within ${t}s, $(wc -l < "$OUT/demo_cuda.log") lines (demo_cuda.log)" | tee -a "$L"
+    else
+      echo "demo skipped (${t}s left)" | tee -a "$L"
+    fi
+    # ab17.json stays a file of its own (the bundling below would take every *.json into results.tgz)
+    exit 0
+    ;;
   tests_par)
     # the whole suite in one pytest, its tests spread over JOBS processes (pytest-xdist is on the GPU image; the
     # kernel cache is shared safely, Warp renames finished builds into place), within TEST_TIMEOUT seconds

@@ -8,17 +8,34 @@ blocks on CUDA). Writes one JSON per case to ``--out`` and prints a table.
 
     python bench/throughput.py --device cpu --n 1000 --shapes A1-B2 A1-B5
     python bench/throughput.py --device cuda --n 10000 100000 1000000 --shapes A1-B2 A1-B5 A3-B2
+
+Same-bed comparisons across code versions (``gpu_session.sh ab17``): ``--save-bed`` writes the settled bed (every
+array a checkpoint holds: ``Solver.persistent_arrays``, i.e. the particle state, the wall control and the whole
+contact state, pair list with its reference positions, per-pair tangential history and warm starts, wall slots,
+plus the pair-list capacity and the simulated time) to an ``.npz``; ``--load-bed`` builds the same model and a
+solver with that capacity, restores those arrays and times from there, so each code version continues from the
+identical bed and contact history (nothing rebuilt or zeroed). The script uses only the host API that commit
+02cbc78 (before the argument bundles) and the current code share, so it runs with either package on the import
+path; ``--tag`` names the run (JSON name and record), ``--code-label`` records which code it is, and every record
+names the sqwarp files imported and a digest of their sources (``sqwarp_source``).
+
+    python bench/throughput.py --device cuda --n 1000000 --shapes A3-B2 --settle-steps 15000 --steps 0 \
+        --save-bed beds/A3-B2_N1000000.npz
+    PYTHONPATH=runs/old_code:$PYTHONPATH python bench/throughput.py --device cuda \
+        --load-bed beds/A3-B2_N1000000.npz --tag old_r1 --code-label 02cbc78
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import hashlib
 import json
 import math
 import os
 import platform
 import re
+import sys
 import time
 
 import numpy as np
@@ -55,12 +72,15 @@ def build_case(
     iterative_spheres: bool = False,
     cull: bool = True,
     compact: bool = True,
+    capacity: int | None = None,
+    pack: bool = True,
 ):
     """A model, state and solver for ``n`` particles on a lattice in a box (floor + 4 side walls); with
     ``conservative`` the common-normal contact geometry and the contact radius kept from each contact's onset;
     with ``iterative_spheres`` spheres (A1-B2) go through the deepest-point iterations, not the closed form;
     ``cull`` is the narrow phase's separating-axis cull (``NarrowphaseSettings.separating_axis_cull``), ``compact``
-    the compacted contact stage (``Solver(compact=...)``)."""
+    the compacted contact stage (``Solver(compact=...)``); ``capacity`` the pair list's (None: sized by the solver);
+    without ``pack`` the state is left unset (the box is the same; :func:`load_bed` fills the state)."""
     from sqwarp.kernels.narrowphase import NarrowphaseSettings
 
     from sqwarp.model import Material, Model
@@ -85,9 +105,10 @@ def build_case(
             break
         H += pitch
     lo, hi = (0.0, 0.0, 0.0), (L, L, H)
-    rng = np.random.default_rng(seed)
-    # jitter breaks the lattice symmetry (an unjittered stack of spheres settles into vertical chains)
-    x, q = lattice_pack(shape, lo, hi, count=n, rng=rng, orientation="random", spacing_factor=sf, jitter=jit)
+    if pack:
+        rng = np.random.default_rng(seed)
+        # jitter breaks the lattice symmetry (an unjittered stack of spheres settles into vertical chains)
+        x, q = lattice_pack(shape, lo, hi, count=n, rng=rng, orientation="random", spacing_factor=sf, jitter=jit)
     mat = Material(
         density=2500.0,
         youngs_modulus=1.0e6,
@@ -98,10 +119,12 @@ def build_case(
     )
     model = Model.from_shapes([shape] * n, material=mat, device=device, walls=box_walls(lo, hi))
     state = State(n, device)
-    state.set_from_numpy(x, q)
+    if pack:
+        state.set_from_numpy(x, q)
     solver = Solver(
         model,
         1.0e-5,
+        capacity=capacity,
         check_interval=100,
         snapshot=snapshot,
         precision=precision,
@@ -135,14 +158,29 @@ def run_case(
     cull: bool = True,
     compact: bool = True,
     compare: tuple[str, ...] = (),
+    save_bed: str | None = None,
+    load_bed: str | None = None,
+    lean: bool = False,
 ) -> list[dict]:
     """Build, settle and time one case; returns its result, then those of the ``compare`` variants (``VARIANTS``)
-    timed one after the other on the same settled bed (``same_bed_as``: the first result)."""
+    timed one after the other on the same settled bed (``same_bed_as``: the first result).
+
+    ``save_bed``: write the settled bed there (:func:`save_bed_file`) before the timing; ``load_bed``: instead of
+    building and settling, continue from that bed (its shape, N, skin, pair filter, contact geometry and contact
+    path replace the arguments'); ``steps`` 0: no timing (nothing returned), e.g. to only save a bed; ``lean``:
+    no diagnostics after the timing (iterations, cull share, memory parts)."""
+    bed = None
+    if load_bed:
+        bed_arrays, bed = read_bed_file(load_bed)
+        tag, n = bed["case"], int(bed["N"])
+        skin_factor, pair_filter = float(bed["skin_factor"]), bed["pair_filter"]
+        conservative, fused = bool(bed["conservative"]), bool(bed["fused"])
     A, B = parse_shape(tag)
     dev = wp.get_device(device)
     gc.collect()
     wp.synchronize_device(device)
     mem0 = int(wp.get_mempool_used_mem_current(dev)) if dev.is_cuda and wp.is_mempool_enabled(dev) else None
+    t0 = time.perf_counter()
     model, state, solver = build_case(
         A,
         B,
@@ -158,13 +196,39 @@ def run_case(
         iterative_spheres=iterative_spheres,
         cull=cull,
         compact=compact,
+        capacity=int(bed["capacity"]) if bed else None,
+        pack=bed is None,
     )
-    t0 = time.perf_counter()
-    solver.simulate(state, settle_steps)  # settling (includes compilation and the first graph capture)
-    wp.synchronize_device(device)
-    t_settle = time.perf_counter() - t0
-    r = time_steps(tag, model, state, solver, steps, mem0, profile_steps)
+    if bed:
+        restore_bed(bed_arrays, bed, model, state, solver)
+        del bed_arrays
+        settle_steps, t_settle = int(bed["settle_steps"]), None
+        t_load = time.perf_counter() - t0
+    else:
+        t0 = time.perf_counter()
+        solver.simulate(state, settle_steps)  # settling (includes compilation and the first graph capture)
+        wp.synchronize_device(device)
+        t_settle, t_load = time.perf_counter() - t0, None
+    if save_bed:
+        save_bed_file(
+            save_bed,
+            state,
+            solver,
+            case=tag,
+            N=n,
+            settle_steps=settle_steps,
+            skin_factor=skin_factor,
+            pair_filter=pair_filter,
+            conservative=conservative,
+            fused=fused,
+            snapshot=snapshot,
+        )
+    if steps <= 0:
+        return []
+    r = time_steps(tag, model, state, solver, steps, mem0, profile_steps, lean)
     r.update(settle_steps=settle_steps, settle_wall_time_s=t_settle, snapshot=snapshot, skin_factor=skin_factor)
+    if bed:
+        r.update(bed=bed, bed_path=os.path.abspath(load_bed), bed_load_wall_time_s=t_load)
     out = [r]
     first = {k: v for k, v in r.items() if k != "profile"}
     for name in compare:
@@ -178,12 +242,95 @@ def run_case(
             contact_block_dim=v["block_dim"],
             contact_max_registers=v["max_registers"],
         )
-        r2 = time_steps(tag, model, state, solver, steps, None, profile_steps)
+        r2 = time_steps(tag, model, state, solver, steps, None, profile_steps, lean)
         r2.update(settle_steps=settle_steps, snapshot=snapshot, skin_factor=skin_factor, same_bed_as=first)
         r2["variant"] = name
         r2["device_memory_bytes_per_particle"] = r["device_memory_bytes_per_particle"]
         out.append(r2)
     return out
+
+
+BED_FORMAT = 1
+"""Version of the ``.npz`` bed layout written by :func:`save_bed_file`."""
+
+
+def save_bed_file(path: str, state, solver, **meta) -> None:
+    """Write a settled bed: every array a checkpoint holds (``Solver.persistent_arrays``: ``state/...``,
+    ``control/...``, ``contacts/...``, copied to the host), and under ``meta`` (a JSON string) the case, the
+    pair-list capacity (the restore needs the same), the simulated time, the box and ``meta``. Uncompressed
+    (about 0.6 GB at N = 1e6), written to ``path.tmp`` and renamed, so a bed cut short is never found."""
+    wp.synchronize_device(solver.device)
+    arrays = {k: a.numpy().copy() for k, a in solver.persistent_arrays(state).items()}
+    walls = solver.model.walls
+    info = {
+        "format": BED_FORMAT,
+        **meta,
+        "capacity": int(solver.pairs.capacity),
+        "time": float(state.time),
+        "wall_points": [list(map(float, w.point)) for w in walls],
+        "saved_by": code_record(),
+        "saved_with_warp": wp.__version__,
+        "saved_on": wp.get_device(solver.device).name,
+    }
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, meta=np.array(json.dumps(info)), **arrays)
+    os.replace(tmp, path)
+    print(f"bed saved: {path} ({os.path.getsize(path) / 1e6:.1f} MB, {len(arrays)} arrays)", flush=True)
+
+
+def read_bed_file(path: str) -> tuple[dict[str, np.ndarray], dict]:
+    """The arrays and the metadata of a bed written by :func:`save_bed_file`."""
+    with np.load(path, allow_pickle=False) as z:
+        info = json.loads(str(z["meta"]))
+        arrays = {k: z[k] for k in z.files if k != "meta"}
+    if info.get("format") != BED_FORMAT:
+        raise SystemExit(f"{path}: bed format {info.get('format')!r}, expected {BED_FORMAT}")
+    return arrays, info
+
+
+def restore_bed(arrays: dict[str, np.ndarray], info: dict, model, state, solver) -> None:
+    """Put a bed's arrays into a freshly built case (same shape, N and capacity), as a checkpoint resume does."""
+    pts = [list(map(float, w.point)) for w in model.walls]
+    if not np.allclose(pts, info["wall_points"], rtol=1e-6, atol=1e-9):
+        raise SystemExit("the bed's box differs from the one built here")
+
+    def group(prefix: str) -> dict[str, np.ndarray]:
+        return {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
+
+    state.load_state_dict(group("state/"))
+    solver.control.load_state_dict(group("control/"))
+    solver.contact_set.load_state_dict(group("contacts/"))
+    state.time = float(info["time"])
+    wp.synchronize_device(solver.device)
+
+
+_CODE_LABEL = [None]
+
+
+def code_record() -> dict:
+    """Which sqwarp source is running: the files of the package and of its kernels, a digest of every sqwarp module
+    loaded so far (name and source), and ``--code-label``."""
+    import sqwarp.kernels.contact_step as cs
+
+    import sqwarp
+
+    h = hashlib.sha256()
+    mods = {}
+    for name in sorted(m for m in sys.modules if m == "sqwarp" or m.startswith("sqwarp.")):
+        f = getattr(sys.modules[name], "__file__", None)
+        if f and os.path.isfile(f):
+            with open(f, "rb") as fh:
+                data = fh.read()
+            h.update(name.encode() + b"\0" + hashlib.sha256(data).digest())
+            mods[name] = hashlib.sha256(data).hexdigest()[:12]
+    return {
+        "label": _CODE_LABEL[0],
+        "sqwarp_file": os.path.abspath(sqwarp.__file__),
+        "kernels_file": os.path.abspath(cs.__file__),
+        "modules_digest": h.hexdigest()[:16],
+        "module_sha256": mods,
+    }
 
 
 # --compare variants of the contact stage, each what it changes from the default: the separating-axis cull, the
@@ -206,9 +353,12 @@ VARIANTS = {
 }
 
 
-def time_steps(tag: str, model, state, solver, steps: int, mem0: int | None, profile_steps: int) -> dict:
+def time_steps(
+    tag: str, model, state, solver, steps: int, mem0: int | None, profile_steps: int, lean: bool = False
+) -> dict:
     """Time ``steps`` steps of a built (and settled) case after a warm-up block; the result fields that describe
-    the timed steps (``mem0``: the mempool's use before the case was built, or None)."""
+    the timed steps (``mem0``: the mempool's use before the case was built, or None; ``lean``: without the
+    diagnostics after the timing, iterations per contact, culled share and memory by part)."""
     n = model.particle_count
     device = solver.device
     dev = wp.get_device(device)
@@ -234,12 +384,15 @@ def time_steps(tag: str, model, state, solver, steps: int, mem0: int | None, pro
         mem = int(wp.get_mempool_used_mem_current(dev)) - mem0
     # iterations per pair from the full narrow-phase output (the fused kernel does not store them); evaluated
     # after the timing and without changing the run
-    geo = solver.contact_geometry(state)
-    iters, flags = geo.iterations_numpy()[:count], geo.flags_numpy()[:count]
-    del geo
+    if lean:
+        iters = flags = None
+    else:
+        geo = solver.contact_geometry(state)
+        iters, flags = geo.iterations_numpy()[:count], geo.flags_numpy()[:count]
+        del geo
     st1 = solver.contacts.stats.numpy()
     solves = max(1, int(contact.sum()) * steps)
-    parts = solver.memory_report(state)
+    parts = None if lean else solver.memory_report(state)
     prof = profile(solver, state, profile_steps) if profile_steps and dev.is_cuda else None
     return {
         "case": tag,
@@ -255,7 +408,9 @@ def time_steps(tag: str, model, state, solver, steps: int, mem0: int | None, pro
         "particle_steps_per_s": n * steps / wall,
         "contacts_per_particle": 2.0 * float(contact.sum()) / n,
         "candidate_pairs_per_particle": count / n,
-        "mean_newton_iterations_per_contact": float(iters[contact].mean()) if contact.any() else 0.0,
+        "mean_newton_iterations_per_contact": (
+            None if iters is None else float(iters[contact].mean()) if contact.any() else 0.0
+        ),
         "fallback_rate": float(st1[1] - st0[1]) / solves,
         "failure_rate": float(st1[0] - st0[0]) / solves,
         "pair_list_rebuilds": int(solver.pairs.rebuild_count.numpy()[0]) - rb0,
@@ -278,10 +433,13 @@ def time_steps(tag: str, model, state, solver, steps: int, mem0: int | None, pro
         "contact_block_dim": solver.contact_block_dim if solver.compact else None,
         "contact_max_registers": solver.contact_max_registers if solver.compact else None,
         # share of the stored pairs the cull proved apart without a solve, in one evaluation after the timing
-        "culled_fraction_of_pairs": float(np.mean((flags & FLAG_CULLED) != 0)) if count else 0.0,
+        "culled_fraction_of_pairs": (
+            None if flags is None else float(np.mean((flags & FLAG_CULLED) != 0)) if count else 0.0
+        ),
         "pair_list_capacity_per_particle": solver.pairs.capacity / n,
         "profile": prof,
         "host": platform.node(),
+        "sqwarp_source": code_record(),
     }
 
 
@@ -356,6 +514,10 @@ def time_example_dem(path: str | None, device: str, frames: int = 60) -> dict:
     }
 
 
+def _fmt(v, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cuda:0" if wp.is_cuda_available() else "cpu")
@@ -393,6 +555,22 @@ def main() -> None:
     )
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     ap.add_argument(
+        "--save-bed",
+        metavar="PATH",
+        help="after settling, write the bed (state, walls, contact state) to this .npz; {case} and {n} are "
+        "replaced by the shape and N (needed when there are several cases); --steps 0: only save it",
+    )
+    ap.add_argument(
+        "--load-bed",
+        nargs="+",
+        metavar="PATH",
+        help="no building or settling: continue from these beds (each its own case: shape, N, skin, pair filter "
+        "and contact path from the bed; --n and --shapes ignored)",
+    )
+    ap.add_argument("--tag", default="", help="name of this run, in the JSON file name and record (e.g. new_r1)")
+    ap.add_argument("--code-label", default=None, help="which code this is (e.g. a commit), recorded in the JSON")
+    ap.add_argument("--lean", action="store_true", help="no diagnostics after the timing (iterations, memory parts)")
+    ap.add_argument(
         "--baseline",
         nargs="?",
         const="",
@@ -400,6 +578,16 @@ def main() -> None:
         help="also time Warp's example_dem.py (optionally the path of the file)",
     )
     args = ap.parse_args()
+    if args.tag and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
+        ap.error("--tag: letters, digits, '_', '-', '.' only")
+    cases = [(n, tag) for n in args.n for tag in args.shapes]
+    if args.load_bed:
+        cases = [(None, None)] * len(args.load_bed)
+        if args.save_bed:
+            ap.error("--save-bed with --load-bed")
+    elif args.save_bed and len(cases) > 1 and not ("{case}" in args.save_bed and "{n}" in args.save_bed):
+        ap.error("--save-bed for several cases needs {case} and {n} in the path")
+    _CODE_LABEL[0] = args.code_label
     from sqwarp._warp import quiet_warp
 
     quiet_warp()  # no banner or module-load lines, on any Warp version
@@ -414,59 +602,67 @@ def main() -> None:
         )
         with open(os.path.join(args.out, f"example_dem_{base['device_name'].replace(' ', '_')}.json"), "w") as fh:
             json.dump(base, fh, indent=2)
-    for n in args.n:
-        for tag in args.shapes:
-            results = run_case(
-                tag,
-                n,
-                args.device,
-                args.steps,
-                args.settle_steps,
-                args.snapshot,
-                args.precision,
-                not args.two_kernel,
-                args.deterministic,
-                args.profile,
-                args.pair_filter,
-                args.skin_factor,
-                args.conservative,
-                args.iterative_spheres,
-                cull=not args.no_cull,
-                compact=not args.no_compact,
-                compare=tuple(args.compare),
+    for k_case, (n, tag) in enumerate(cases):
+        results = run_case(
+            tag,
+            n,
+            args.device,
+            args.steps,
+            args.settle_steps,
+            args.snapshot,
+            args.precision,
+            not args.two_kernel,
+            args.deterministic,
+            args.profile,
+            args.pair_filter,
+            args.skin_factor,
+            args.conservative,
+            args.iterative_spheres,
+            cull=not args.no_cull,
+            compact=not args.no_compact,
+            compare=tuple(args.compare),
+            save_bed=args.save_bed.format(case=tag, n=n) if args.save_bed else None,
+            load_bed=args.load_bed[k_case] if args.load_bed else None,
+            lean=args.lean,
+        )
+        suffix = ("_hostsnap" if args.snapshot == "host" else "") + ("_np64" if args.precision == "float64" else "")
+        suffix += "" if args.pair_filter == "auto" else f"_{args.pair_filter}"
+        suffix += "" if args.skin_factor == 0.2 else f"_skin{args.skin_factor:g}"
+        suffix += ("_twokernel" if args.two_kernel else "") + ("_deterministic" if args.deterministic else "")
+        suffix += ("_conservative" if args.conservative else "") + ("_iterative" if args.iterative_spheres else "")
+        if results:
+            tag, n = results[0]["case"], results[0]["N"]
+            suffix += "_bed" if args.load_bed else ""
+            suffix += f"_{args.tag}" if args.tag else ""
+        for k, r in enumerate(results):
+            r["tag"] = args.tag or None
+            if base is not None:
+                r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
+                r["ratio_to_example_dem"] = r["particle_steps_per_s"] / base["particle_steps_per_s"]
+            rows.append(r)
+            tail = suffix + ("" if r["separating_axis_cull"] else "_nocull")
+            tail += "" if r["compacted_contact_stage"] or not r["separating_axis_cull"] else "_nocompact"
+            tail += f"_samebed_{r['variant']}" if k else ""
+            name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}{tail}.json"
+            with open(os.path.join(args.out, name), "w") as fh:
+                json.dump(r, fh, indent=2)
+            print(
+                f"{r['device_name']:>24s} {tag:>8s} N={n:>8d}  {r['particle_steps_per_s']:.3e} particle-steps/s  "
+                f"{r['steps_per_s']:.1f} steps/s  Z={r['contacts_per_particle']:.2f}  "
+                f"iters={_fmt(r['mean_newton_iterations_per_contact'], '.2f')}  fail={r['failure_rate']:.1e}  "
+                f"cull={'on' if r['separating_axis_cull'] else 'off'} "
+                f"({_fmt(r['culled_fraction_of_pairs'], '.0%')} culled)  "
+                f"compact={'on' if r['compacted_contact_stage'] else 'off'}"
+                + (f"  same bed: {r['variant']}" if k else "")
+                + (f"  [{args.tag}]" if args.tag else ""),
+                flush=True,
             )
-            suffix = ("_hostsnap" if args.snapshot == "host" else "") + ("_np64" if args.precision == "float64" else "")
-            suffix += "" if args.pair_filter == "auto" else f"_{args.pair_filter}"
-            suffix += "" if args.skin_factor == 0.2 else f"_skin{args.skin_factor:g}"
-            suffix += ("_twokernel" if args.two_kernel else "") + ("_deterministic" if args.deterministic else "")
-            suffix += ("_conservative" if args.conservative else "") + ("_iterative" if args.iterative_spheres else "")
-            for k, r in enumerate(results):
-                if base is not None:
-                    r["example_dem_particle_steps_per_s"] = base["particle_steps_per_s"]
-                    r["ratio_to_example_dem"] = r["particle_steps_per_s"] / base["particle_steps_per_s"]
-                rows.append(r)
-                tail = suffix + ("" if r["separating_axis_cull"] else "_nocull")
-                tail += "" if r["compacted_contact_stage"] or not r["separating_axis_cull"] else "_nocompact"
-                tail += f"_samebed_{r['variant']}" if k else ""
-                name = f"throughput_{r['device_name'].replace(' ', '_')}_{tag}_N{n}{tail}.json"
-                with open(os.path.join(args.out, name), "w") as fh:
-                    json.dump(r, fh, indent=2)
-                print(
-                    f"{r['device_name']:>24s} {tag:>8s} N={n:>8d}  {r['particle_steps_per_s']:.3e} particle-steps/s  "
-                    f"{r['steps_per_s']:.1f} steps/s  Z={r['contacts_per_particle']:.2f}  "
-                    f"iters={r['mean_newton_iterations_per_contact']:.2f}  fail={r['failure_rate']:.1e}  "
-                    f"cull={'on' if r['separating_axis_cull'] else 'off'} "
-                    f"({r['culled_fraction_of_pairs']:.0%} culled)  "
-                    f"compact={'on' if r['compacted_contact_stage'] else 'off'}"
-                    + (f"  same bed: {r['variant']}" if k else ""),
-                    flush=True,
-                )
-                if r["profile"]:
-                    pr = r["profile"]
-                    print(f"    profile over {pr['steps']} uncaptured steps: {pr['gpu_us_per_step']:.1f} us GPU/step")
-                    for name, a in list(pr["activities"].items())[:12]:
-                        per, frac = a["launches_per_step"], a["fraction"]
-                        print(f"    {a['us_per_step']:8.2f} us {per:6.2f}/step {frac:6.1%}  {name}")
+            if r["profile"]:
+                pr = r["profile"]
+                print(f"    profile over {pr['steps']} uncaptured steps: {pr['gpu_us_per_step']:.1f} us GPU/step")
+                for name, a in list(pr["activities"].items())[:12]:
+                    per, frac = a["launches_per_step"], a["fraction"]
+                    print(f"    {a['us_per_step']:8.2f} us {per:6.2f}/step {frac:6.1%}  {name}")
 
 
 if __name__ == "__main__":
