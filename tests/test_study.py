@@ -64,6 +64,27 @@ def test_jin2025_expands_to_the_papers_24_cases():
     assert [c.name for c in m.cases] == ["man2021_cubes_tube"] and len(m.tasks()) == 3
 
 
+def test_man2021_dt_halves_only_the_time_step():
+    """configs/study/man2021_dt.toml against man2021.toml: the same case with dt halved (2e-5 -> 1e-5 s) and nothing
+    else changed, so its energy-balance error against man2021's seed 1 tells the time integration's share. Exact
+    comparison of TOML values."""
+    half = load_study(ROOT / "configs/study/man2021_dt.toml", "/nonexistent/study")
+    base = load_study(ROOT / "configs/study/man2021.toml", "/nonexistent/study")
+    (t,) = half.tasks()
+    ref = base.tasks()[0]
+    assert t.seed == ref.seed == 1
+    assert t.config["time"]["dt"] == 1.0e-5 and ref.config["time"]["dt"] == 2.0e-5
+
+    def without_dt_and_name(cfg: dict) -> dict:
+        return {
+            **{k: v for k, v in cfg.items() if k not in ("time", "run")},
+            "time": {k: v for k, v in cfg["time"].items() if k != "dt"},
+            "run": {k: v for k, v in cfg["run"].items() if k != "name"},
+        }
+
+    assert without_dt_and_name(t.config) == without_dt_and_name(ref.config)
+
+
 def test_conservative_studies_change_only_the_contact_model():
     """The two conservative-model study files (the blocky Jin et al. cases, the Man et al. cubes) against the
     studies they are compared with: the same cases and seeds' configs except the two keys of the conservative
