@@ -23,7 +23,9 @@
 #            `sqwarp demo --device cuda` (demo_cuda.log: is it quiet?). Env (defaults): AB_SHAPES, AB_N (1000000),
 #            AB_STEPS (200), AB_DEVICE (cuda:0), AB_SETTLE (15000; A1-B2 6000), AB_ORDER ("new old new old"),
 #            AB_BEDS ($HOME/beds), AB_OLD (runs/old_code), AB_DEMO_DEVICE (cuda; "" skips the demo), BUDGET (540)
-#            Kernel packs for it: bench/prebuild_ab.sh (.gpu/kcache-ab17-new.tar.xz, -old.tar.xz).
+#            runs/old_code: bash bench/old_code.sh 02cbc78; kernel packs for it (.gpu/kcache-ab17-new.tar.xz,
+#            -old.tar.xz): bash bench/old_code.sh HEAD /tmp/new_code, then PY=<python of a venv with the GPU's
+#            Warp version> bash bench/prebuild_ab.sh /tmp/new_code runs/old_code .gpu/kcache-ab17
 # Kernels built ahead of time (bench/prebuild_cuda.py, on a CPU machine) and carried as .gpu/kcache*.tar.xz are
 # unpacked into the kernel cache first, e.g. for cull, one pack per bench invocation below:
 #   python bench/prebuild_cuda.py --out .gpu/kcache-a3b2.tar.xz -- bench/throughput.py --device cpu --n 300 \
