@@ -4,8 +4,9 @@
 # what the process created before it loads), for the current code (settle + save, then load) and for the old code
 # (load), and the modules each process loads are packed into one tar.xz per version.
 #   PY: the Python of a venv with the GPU machine's Warp version (the kernel cache is per version), e.g.
-#       a venv with warp-lang 1.19.0; NEW / OLD: directories holding a sqwarp package with its kernels inside
-#       (git archive of sqwarp/, kernels/ -> sqwarp/kernels/, configs/ -> sqwarp/configs/), as runs/old_code
+#       a venv with warp-lang 1.19.0; NEW / OLD: directories holding a sqwarp package with its kernels inside,
+#       as bench/old_code.sh makes them
+#   bash bench/old_code.sh HEAD /tmp/new_code && bash bench/old_code.sh 02cbc78 runs/old_code
 #   bash bench/prebuild_ab.sh /tmp/new_code runs/old_code .gpu/kcache-ab17
 # writes .gpu/kcache-ab17-new.tar.xz and .gpu/kcache-ab17-old.tar.xz
 set -eu

@@ -100,8 +100,10 @@ def test_conservative_studies_change_only_the_contact_model():
             ref = by[c.name.removesuffix(suffix)]
             assert c.overrides["solver.contact_geometry"] == "common_normal"
             assert c.overrides["material.curvature_radius_update"] == "onset"
-            rest = {k: v for k, v in c.overrides.items() if k.split(".")[0] not in ("solver", "material")}
-            assert rest == {k: v for k, v in ref.overrides.items() if k.split(".")[0] not in ("solver", "material")}
+            model_keys = ("solver.contact_geometry", "material.curvature_radius_update")
+            assert {k: v for k, v in c.overrides.items() if k not in model_keys} == {
+                k: v for k, v in ref.overrides.items() if k not in model_keys
+            }
 
 
 @pytest.mark.parametrize(
