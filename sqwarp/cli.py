@@ -7,10 +7,11 @@ failed (non-finite state; the last checkpoint is kept), 130 when interrupted (Ct
 finished run prints its result and exits 0 without changing anything (``demo --resume`` renders its PNGs only if
 it has none).
 
-Ctrl-C during ``run``/``demo``: during the collapse, the run stops at the end of the current block, writes a
-checkpoint of that state and prints the command that resumes it (exactly); a second Ctrl-C stops at once, keeping
-the last periodic checkpoint. During deposition there is no checkpoint yet: the message says so, and the run must
-be started again (``--overwrite``). Exit status 130 either way, without a traceback.
+Ctrl-C during ``run``/``demo``: the run stops at the end of the current block of the collapse (settling chunk of
+the deposition), writes a checkpoint of that state and prints the command that resumes it (exactly); a second
+Ctrl-C stops at once, keeping the last periodic checkpoint. Only while the particles are generated is there no
+checkpoint yet: the message says so, and the run must be started again (``--overwrite``). Exit status 130 either
+way, without a traceback.
 
 Warp's banner, module-load lines and, on a machine without an NVIDIA driver, its "could not find or load the
 NVIDIA CUDA driver" line are not shown (:mod:`sqwarp._warp`); ``SQWARP_WARP_VERBOSE=1`` shows them.
@@ -170,8 +171,9 @@ def _interrupted_message(args: argparse.Namespace, exc: KeyboardInterrupt) -> st
         return "\nsqwarp: interrupted"
     if isinstance(exc, RunInterrupted):
         if exc.time is not None:
+            where = f"in deposition stage {exc.stage}/3 " if exc.stage is not None else ""
             return (
-                f"sqwarp: interrupted at t = {exc.time:.4g} s; checkpoint written; resume with: "
+                f"sqwarp: interrupted {where}at t = {exc.time:.4g} s; checkpoint written; resume with: "
                 f"{_rerun_command(args, exc.out, '--resume')}"
             )
         return (
@@ -192,7 +194,10 @@ def _interrupted_message(args: argparse.Namespace, exc: KeyboardInterrupt) -> st
         try:
             from sqwarp.io.h5 import read_checkpoint_meta
 
-            at = f" (t = {float(read_checkpoint_meta(out / 'checkpoint.h5')['time']):.4g} s)"
+            meta = read_checkpoint_meta(out / "checkpoint.h5")
+            stage = f"deposition stage {int(meta['stage']) + 1}/3, " if meta.get("phase") == "deposition" else ""
+            t = float(meta["time"]) - float(meta.get("stage_t0", 0.0))  # deposition: the stage's time
+            at = f" ({stage}t = {t:.4g} s)"
         except Exception:
             at = ""
         return (

@@ -213,7 +213,11 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
         "vtk_meshes": (_bool, False, "also write superquadric surface meshes (vtk/mesh_NNNNNN.vtp)"),
         "vtk_contacts": (_bool, False, "also write the contact network (vtk/contacts_NNNNNN.vtp, a line per pair)"),
         "render_times": (_list(NONNEG), (0.1, 0.25), "times after gate removal for velocity snapshots [s]"),
-        "checkpoint_interval": (POS, 0.05, "time between checkpoint.h5 updates [s]"),
+        "checkpoint_interval": (
+            POS,
+            0.05,
+            "time between checkpoint.h5 updates, in each deposition stage and in the collapse [s]",
+        ),
     },
     "solver": {
         "skin_factor": (_range(0.01, 2.0), 0.2, "pair-list skin / largest bounding radius"),

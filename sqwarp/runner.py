@@ -60,23 +60,30 @@ class RunInterrupted(KeyboardInterrupt):
 
     Attributes:
         out: the run directory.
-        phase: ``"deposition"``: stopped before the first checkpoint (nothing to resume; the run must be started
-            again, with ``overwrite``); ``"collapse"``: a checkpoint of the state at the end of the last completed
-            block was written (resumable, exactly).
-        time: the simulated time of that checkpoint [s] (None for ``"deposition"``).
+        phase: ``"deposition"`` or ``"collapse"``: where the run stopped.
+        time: the simulated time of the checkpoint written at the end of the last completed block or settling
+            chunk [s] (resumable, exactly; in deposition, the time of the running settling stage); None: stopped
+            before the first checkpoint (while the particles were generated: nothing to resume, the run must be
+            started again, with ``overwrite``).
+        stage: the deposition stage (1-3) the checkpoint is in (None in the collapse).
     """
 
-    def __init__(self, out: str | Path, phase: str, time: float | None = None) -> None:
-        self.out, self.phase, self.time = Path(out), phase, time
+    def __init__(self, out: str | Path, phase: str, time: float | None = None, stage: int | None = None) -> None:
+        self.out, self.phase, self.time, self.stage = Path(out), phase, time, stage
         if time is None:
             super().__init__(f"interrupted during {phase}, before the first checkpoint ({self.out})")
+        elif stage is not None:
+            super().__init__(
+                f"interrupted in deposition stage {stage}/3 at t = {time:.6g} s; checkpoint written ({self.out})"
+            )
         else:
             super().__init__(f"interrupted at t = {time:.6g} s; checkpoint written ({self.out})")
 
 
 class _DeferredInterrupt:
-    """Context of the collapse loop of :func:`run`: a first Ctrl-C (SIGINT) only sets ``requested``, and the loop
-    writes a checkpoint at the end of the current block and raises :class:`RunInterrupted`, so the checkpoint
+    """Context of the deposition and the collapse loop of :func:`run`: a first Ctrl-C (SIGINT) only sets
+    ``requested``, and the run writes a checkpoint at the end of the current block (settling chunk in deposition)
+    and raises :class:`RunInterrupted`, so the checkpoint
     holds a consistent state; a second Ctrl-C raises :class:`KeyboardInterrupt` at once (the previous checkpoint
     stays). Active only in the main thread and where SIGINT has Python's default handler (the handler is restored
     on exit); elsewhere ``requested`` stays False and Ctrl-C behaves as it did before."""
@@ -169,9 +176,10 @@ def run_state(out: str | Path) -> str:
 
     - ``"missing"``: no such directory, or an empty one (nothing to resume);
     - ``"finished"``: it has ``summary.json`` (written atomically as the very last step of a run);
-    - ``"partial"``: it has ``checkpoint.h5`` but no summary (killed or failed during the collapse; resumable);
-    - ``"incomplete"``: anything else that is not empty (e.g. killed during deposition, before the first
-      checkpoint; not resumable).
+    - ``"partial"``: it has ``checkpoint.h5`` but no summary (killed or failed during deposition or the collapse;
+      resumable);
+    - ``"incomplete"``: anything else that is not empty (e.g. killed while the particles were generated, before
+      the first checkpoint; not resumable).
     """
     p = Path(out)
     if not p.exists() or (p.is_dir() and not any(p.iterdir())):
@@ -198,7 +206,7 @@ def _check_out_dir(p: Path, *, resume: bool, overwrite: bool) -> str:
         if state == "incomplete":
             raise RunDirError(
                 f"--resume: {p} has no checkpoint.h5 to resume from (the run stopped before its first checkpoint, "
-                "e.g. during deposition); rerun with --overwrite"
+                "e.g. while its particles were generated); rerun with --overwrite"
             )
     elif state != "missing" and not overwrite:
         raise RunDirError(f"output directory {p} exists and is not empty; use --resume or --overwrite")
@@ -550,12 +558,10 @@ def load_run_state(arrays: Mapping[str, np.ndarray], state, solver) -> None:
     solver.contact_set.load_state_dict(group("contacts/"))
 
 
-def _restore_checkpoint(cfg: Config, device: str, ck_path: Path):
-    """The collapse system as of the checkpoint: ``(model, state, solver, step, meta, pairs)``, ``pairs`` the
-    touching particle pairs of the checkpoint's sample (None for checkpoints of older versions)."""
-    from sqwarp.io.h5 import read_checkpoint
-
-    arrays, meta = read_checkpoint(ck_path)
+def _restore_checkpoint(cfg: Config, device: str, ck_path: Path, arrays: Mapping[str, np.ndarray], meta: dict):
+    """The collapse system as of the checkpoint (read: ``arrays``, ``meta``): ``(model, state, solver, step,
+    meta, pairs)``, ``pairs`` the touching particle pairs of the checkpoint's sample (None for checkpoints of
+    older versions)."""
     if "capacity" not in meta or not {"x", "q", "v", "w"} <= set(arrays):
         raise RunDirError(_OTHER_VERSION.format(ck_path))
     model, state, solver = _build_collapse(
@@ -578,11 +584,95 @@ _OTHER_VERSION = (
 )
 
 
-def _initial_particles(cfg: Config, device: str, outp: Path, bar, dt: float):
+def _deposition_resume(ck_path: Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]):
+    """The :class:`~sqwarp.scene.column.DepositionResume` of a deposition checkpoint (:func:`_deposition_hook`)."""
+    from sqwarp.scene.column import DepositionResume
+
+    if not {"x", "q", "v", "w"} <= set(arrays):
+        raise RunDirError(_OTHER_VERSION.format(ck_path))
+
+    def restore(state, solver) -> None:
+        try:
+            load_run_state(arrays, state, solver)
+        except ValueError:
+            raise RunDirError(_OTHER_VERSION.format(ck_path)) from None
+        solver.diagnostics.narrow_failures = int(meta["narrow_failures"])
+        solver.diagnostics.narrow_fallbacks = int(meta["narrow_fallbacks"])
+        state.time = float(meta["time"])
+
+    return DepositionResume(
+        stage=int(meta["stage"]),
+        stage_t0=float(meta["stage_t0"]),
+        stage_f0=int(meta["stage_f0"]),
+        stage_wall_s=float(meta["stage_wall_s"]),
+        stages=list(meta["stages"]),
+        n0=int(meta["n0"]),
+        x=arrays["x"],
+        q=arrays["q"],
+        v=arrays["v"],
+        w=arrays["w"],
+        capacity=int(meta["capacity"]),
+        restore=restore,
+    )
+
+
+def _deposition_hook(cfg: Config, outp: Path, sigint, t_wall0: float, wall_before: float, abort_after):
+    """``deposit``'s hook: checkpoint.h5 (phase "deposition") at the start of each settling stage, every
+    ``output.checkpoint_interval`` of a stage's simulated time and on Ctrl-C (then :class:`RunInterrupted`), so
+    a run killed in deposition resumes from its last settling chunk there, exactly."""
+    from sqwarp.io.h5 import write_checkpoint
+
+    interval, dt = cfg.sections["output"]["checkpoint_interval"], cfg.sections["time"]["dt"]
+    last = {"time": -math.inf, "count": 0}
+
+    def hook(point) -> None:
+        state, solver = point.state, point.solver
+        due = point.stage_start or state.time - last["time"] >= interval - 0.5 * dt or sigint.requested
+        if due:
+            arrays = run_state_arrays(state, solver)
+            arrays.update({"x": state.x.numpy(), "q": state.q.numpy(), "v": state.v.numpy(), "w": state.w.numpy()})
+            meta = {
+                "phase": "deposition",
+                "time": state.time,
+                "stage": point.stage,
+                "stage_t0": point.stage_t0,
+                "stage_f0": point.stage_f0,
+                "stage_wall_s": point.stage_wall_s,
+                "stages": point.stages,
+                "n0": point.n0,
+                "capacity": solver.pairs.capacity,
+                "narrow_failures": solver.diagnostics.narrow_failures,
+                "narrow_fallbacks": solver.diagnostics.narrow_fallbacks,
+                "config": cfg.to_toml(),  # the run's own resolved config: a resume must give the same
+                "wall_time_s": wall_before + (time.perf_counter() - t_wall0),  # over all sessions, to here
+            }
+            write_checkpoint(outp / "checkpoint.h5", arrays, meta)
+            last["time"] = state.time
+            last["count"] += 1
+            if abort_after is not None and last["count"] >= abort_after:
+                raise RunAborted(f"aborted after {last['count']} deposition checkpoints at t = {state.time:.6g} s")
+        if sigint.requested:
+            raise RunInterrupted(outp, "deposition", state.time - point.stage_t0, point.stage + 1)
+
+    return hook
+
+
+def _initial_particles(
+    cfg: Config,
+    device: str,
+    outp: Path,
+    bar,
+    dt: float,
+    *,
+    t_wall0: float,
+    resume_from: tuple[Path, Mapping[str, np.ndarray], Mapping[str, Any]] | None = None,
+    abort_after: int | None = None,
+):
     """The particles the collapse (or run) starts from, ``(x, q, v, w, prep_report)``: the explicit particles,
-    a saved prepared column (``column.prepared``) or a fresh deposition (written to ``prepared.h5``)."""
+    a saved prepared column (``column.prepared``) or a deposition (written to ``prepared.h5``), fresh or
+    continued from a deposition checkpoint ``resume_from`` (``(path, arrays, meta)``)."""
     from sqwarp.io.h5 import read_prepared, write_prepared
-    from sqwarp.scene.column import Prepared, deposit
+    from sqwarp.scene.column import STAGE_NAMES, Prepared, deposit
 
     if cfg.particles:
         ps = cfg.particles
@@ -599,15 +689,17 @@ def _initial_particles(cfg: Config, device: str, outp: Path, bar, dt: float):
     hist: tuple[list, list] = ([], [])
 
     def dep_progress(stage, t, t_max, ratio):
+        k = STAGE_NAMES.index(stage) + 1
         if stage not in seen:  # a new stage: announce it once, restart its ETA samples
             seen.append(stage)
-            bar.phase(f"[deposition {len(seen)}/{len(DEPOSITION_STAGES)}] {DEPOSITION_STAGES.get(stage, stage)}")
+            resumed = " (resumed from its checkpoint)" if resume_from is not None and len(seen) == 1 else ""
+            bar.phase(f"[deposition {k}/{len(STAGE_NAMES)}] {DEPOSITION_STAGES[stage]}{resumed}")
             hist[0].clear()
             hist[1].clear()
         hist[0].append(t)
         hist[1].append(ratio)
         t_stop = estimate_stop_time(t, t_max, hist[0], hist[1], dep["ke_ratio"], dep["min_time"])
-        label = f"deposition {len(seen)}/{len(DEPOSITION_STAGES)}"
+        label = f"deposition {k}/{len(STAGE_NAMES)}"
         bar.update(label, t, t_max, int(round(t / dt)), f"KE/PE = {ratio:.1e}", t_stop=t_stop)
 
     src = cfg.sections["column"]["prepared"] if cfg.sections["run"]["kind"] == "column" else ""
@@ -621,7 +713,15 @@ def _initial_particles(cfg: Config, device: str, outp: Path, bar, dt: float):
         prep = Prepared(x=pc.x, q=pc.q, v=pc.v, w=pc.w, report=report)
         bar.phase(f"[deposition] none: the prepared column of {src} ({len(pc.x)} particles)")
     else:
-        prep = deposit(cfg, device, progress=dep_progress)
+        resume = _deposition_resume(*resume_from) if resume_from is not None else None
+        wall_before = float(resume_from[2]["wall_time_s"]) if resume_from is not None else 0.0
+        with _DeferredInterrupt() as sigint:
+            hook = _deposition_hook(cfg, outp, sigint, t_wall0, wall_before, abort_after)
+            try:
+                prep = deposit(cfg, device, progress=dep_progress, hook=hook, resume=resume)
+            except KeyboardInterrupt:
+                bar.done()
+                raise
     bar.done()
     n = len(prep.x)
     write_prepared(
@@ -696,31 +796,58 @@ class _Prepared:
     pairs: np.ndarray | None
     """The touching pairs of the checkpoint's sample (resume), else None."""
     resumed: bool
+    """Continued from a checkpoint of the collapse."""
+    deposition_resumed: bool = False
+    """The deposition was continued from one of its checkpoints (the collapse then started afresh)."""
 
 
-def _prepare(cfg: Config, device: str, outp: Path, bar, resume: bool) -> _Prepared:
-    """Preparation: the state of the checkpoint (``resume``), or the initial particles with the gate removed."""
+def _prepare(
+    cfg: Config, device: str, outp: Path, bar, resume: bool, t_wall0: float, abort_deposition: int | None
+) -> _Prepared:
+    """Preparation: the state of the checkpoint (``resume``, of the collapse), or the initial particles (a
+    deposition, fresh or continued from a deposition checkpoint) with the gate removed."""
+    from sqwarp.io.h5 import read_checkpoint
+
     ck_path = outp / "checkpoint.h5"
+    dep_from = None
     if resume and ck_path.exists():
-        model, state, solver, step, meta, pairs = _restore_checkpoint(cfg, device, ck_path)
-        wall_before = float(meta.get("wall_time_s", 0.0))
-        E_p0, report, stopped = float(meta["E_p0"]), meta["prep_report"], meta.get("stop_reason")
-        p = _Prepared(model, state, solver, step, E_p0, report, wall_before, stopped, pairs, True)
-    else:
-        try:
-            x, q, v, w, prep_report = _initial_particles(cfg, device, outp, bar, cfg.sections["time"]["dt"])
-        except KeyboardInterrupt:
-            bar.done()
-            raise RunInterrupted(outp, "deposition") from None
-        model, state, solver = _build_collapse(cfg, device, x, q, v, w)
-        state.time = 0.0
-        _remove_gate(cfg, solver)
-        if _gate_message(cfg):
-            bar.phase(_gate_message(cfg))
-        from sqwarp.kernels.integrate import energies
+        arrays, meta = read_checkpoint(ck_path)
+        if meta.get("phase") == "deposition":
+            dep_from = (ck_path, arrays, meta)
+        else:
+            model, state, solver, step, meta, pairs = _restore_checkpoint(cfg, device, ck_path, arrays, meta)
+            wall_before = float(meta.get("wall_time_s", 0.0))
+            E_p0, report, stopped = float(meta["E_p0"]), meta["prep_report"], meta.get("stop_reason")
+            p = _Prepared(model, state, solver, step, E_p0, report, wall_before, stopped, pairs, True)
+            p.solver.check_interval = _schedule(cfg)["block"]
+            return p
+    try:
+        x, q, v, w, prep_report = _initial_particles(
+            cfg,
+            device,
+            outp,
+            bar,
+            cfg.sections["time"]["dt"],
+            t_wall0=t_wall0,
+            resume_from=dep_from,
+            abort_after=abort_deposition,
+        )
+    except RunInterrupted:
+        raise
+    except KeyboardInterrupt:  # a second Ctrl-C, or one before the first deposition checkpoint
+        bar.done()
+        raise RunInterrupted(outp, "deposition") from None
+    model, state, solver = _build_collapse(cfg, device, x, q, v, w)
+    state.time = 0.0
+    _remove_gate(cfg, solver)
+    if _gate_message(cfg):
+        bar.phase(_gate_message(cfg))
+    from sqwarp.kernels.integrate import energies
 
-        E_p0 = energies(model, state, solver.deterministic)["potential"]
-        p = _Prepared(model, state, solver, 0, E_p0, prep_report, 0.0, None, None, False)
+    E_p0 = energies(model, state, solver.deterministic)["potential"]
+    wall_before = float(dep_from[2]["wall_time_s"]) if dep_from is not None else 0.0
+    p = _Prepared(model, state, solver, 0, E_p0, prep_report, wall_before, None, None, False)
+    p.deposition_resumed = dep_from is not None
     p.solver.check_interval = _schedule(cfg)["block"]
     return p
 
@@ -844,6 +971,7 @@ class _Recorder:
         arrays.update({"x": state.x.numpy(), "q": state.q.numpy(), "v": state.v.numpy(), "w": state.w.numpy()})
         arrays["sample_pairs"] = self.pairs
         meta = {
+            "phase": "collapse",
             "time": state.time,
             "step": p.step,
             "capacity": solver.pairs.capacity,
@@ -947,7 +1075,7 @@ def _summary(cfg: Config, device: str, p: _Prepared, metrics: dict, timing: dict
             "narrow_failures": d.narrow_failures,
             "narrow_fallbacks": d.narrow_fallbacks,
             "pair_list_rollbacks": d.rollbacks,
-            "resumed": bool(p.resumed),
+            "resumed": bool(p.resumed or p.deposition_resumed),
         },
         "preparation": p.prep_report,
         "config": cfg.to_dict(),
@@ -979,6 +1107,7 @@ def run(
     overwrite: bool = False,
     progress: bool = True,
     abort_after_checkpoints: int | None = None,
+    abort_after_deposition_checkpoints: int | None = None,
 ) -> RunResult:
     """Run one simulation and write its run directory (see README, "The run directory": result.h5, summary.json, vtk/,
     checkpoint.h5; rendering is separate, :func:`sqwarp.render.render_run`).
@@ -994,6 +1123,7 @@ def run(
         progress: show a progress line on stderr.
         abort_after_checkpoints: testing aid: raise :class:`RunAborted` right after this many checkpoints of the
             collapse have been written (as if the process had been killed there).
+        abort_after_deposition_checkpoints: the same for the checkpoints of the deposition.
 
     Raises:
         ConfigError: invalid configuration (nothing is written).
@@ -1023,7 +1153,7 @@ def run(
     outp = prepare_out_dir(outp_req, resume=resume, overwrite=overwrite)
     t_wall0 = time.perf_counter()
     bar = Progress(enabled=progress)
-    p = _prepare(cfg, device, outp, bar, resume)
+    p = _prepare(cfg, device, outp, bar, resume, t_wall0, abort_after_deposition_checkpoints)
     rec = _Recorder(cfg, outp, device, p, t_wall0, abort_after_checkpoints)
     if not p.resumed:
         p.solver.evaluate_contacts(p.state)

@@ -237,24 +237,68 @@ def test_ctrl_c_in_collapse_checkpoints_and_resumes_bitwise(tmp_path):
         assert a["series/time"][-1] == pytest.approx(0.1)
 
 
-def test_ctrl_c_in_deposition_says_restart(tmp_path):
-    """SIGINT while the first deposition stage runs: exit 130, no traceback, one line saying the run was
-    interrupted during deposition with the command that starts it again (``--overwrite``), and no checkpoint to
-    resume from (exact: exit status, string equality, file absence). Reference: the run-directory states of
-    sqwarp.runner.run_state (no checkpoint before the collapse starts)."""
-    from sqwarp.runner import run_state
+def test_ctrl_c_in_deposition_checkpoints_and_resumes_bitwise(tmp_path):
+    """SIGINT while the second deposition stage runs: exit 130, no traceback, one line naming the stage and its
+    time with the resume command, and a deposition checkpoint at that time; the printed ``--resume`` announces
+    the stage it continues, completes, and every dataset of prepared.h5 and of result.h5's /series and /frames
+    equals, bitwise, that of the same config run uninterrupted. Reference: that uninterrupted run (in this
+    process); exact because CPU runs are deterministic and the checkpoint holds the state at the end of a
+    settling chunk with the stage's start time and counters."""
+    import json
 
+    from sqwarp.io.h5 import read_checkpoint_meta
+    from sqwarp.runner import DEPOSITION_STAGES, run, run_state
+
+    cfg = _short_tiny()
     path = tmp_path / "tiny.toml"
-    path.write_text(dumps_toml(_short_tiny()))
+    path.write_text(dumps_toml(cfg))
     out = tmp_path / "dep"
     cli = _Cli(["run", str(path), "--out", str(out), "--device", "cpu"], cwd=tmp_path)
-    cli.interrupt_when("[deposition 1/3] [")
+    cli.interrupt_when("[deposition 2/3] [")
     rc, stdout, err = cli.wait()
     lines = _lines(stdout + "\n" + err)
     assert rc == 130 and "Traceback" not in err, err[-3000:]
+    meta = read_checkpoint_meta(out / "checkpoint.h5")
+    assert meta["phase"] == "deposition" and meta["stage"] == 1 and run_state(out) == "partial"
+    t = float(meta["time"]) - float(meta["stage_t0"])
+    resume = f"sqwarp run {path} --out {out} --device cpu --resume"
     msg = [ln for ln in lines if ln.startswith("sqwarp: interrupted")]
     assert msg == [
+        f"sqwarp: interrupted in deposition stage 2/3 at t = {t:.4g} s; checkpoint written; resume with: {resume}"
+    ]
+
+    cli = _Cli(resume.split()[1:], cwd=tmp_path)
+    rc, stdout, err = cli.wait()
+    assert rc == 0, err[-3000:]
+    lines = _lines(stdout + "\n" + err)
+    second = list(DEPOSITION_STAGES.values())[1]
+    assert lines.count(f"[deposition 2/3] {second} (resumed from its checkpoint)") == 1, lines
+    assert not [ln for ln in lines if ln.startswith("[deposition 1/3]")], lines
+    assert json.loads((out / "summary.json").read_text())["run"]["resumed"] is True
+    ref = run(cfg, out=tmp_path / "ref", device="cpu", progress=False)
+    with h5py.File(out / "prepared.h5", "r") as a, h5py.File(ref.out / "prepared.h5", "r") as b:
+        assert sorted(a) == sorted(b)
+        for name in b:
+            assert np.array_equal(a[name][...], b[name][...]), name
+    with h5py.File(out / "result.h5", "r") as a, h5py.File(ref.out / "result.h5", "r") as b:
+        for group in ("series", "frames"):
+            assert sorted(a[group]) == sorted(b[group])
+            for name in b[group]:
+                assert np.array_equal(a[group][name][...], b[group][name][...]), f"{group}/{name}"
+
+
+def test_interrupt_before_the_first_checkpoint_says_restart(tmp_path):
+    """Ctrl-C while the particles are generated (before the first deposition checkpoint): the one line says so
+    and gives the command that starts the run again (``--overwrite``); exact string equality. Reference: the
+    run-directory state "incomplete" of sqwarp.runner.run_state (nothing to resume)."""
+    import argparse
+
+    from sqwarp.cli import _interrupted_message
+    from sqwarp.runner import RunInterrupted
+
+    path, out = tmp_path / "tiny.toml", tmp_path / "dep"
+    args = argparse.Namespace(command="run", config=str(path), out=str(out), device="cpu")
+    assert _interrupted_message(args, RunInterrupted(out, "deposition")) == (
         "sqwarp: interrupted during deposition, before the first checkpoint: nothing to resume; the run must be "
         f"started again: sqwarp run {path} --out {out} --device cpu --overwrite"
-    ], lines
-    assert not (out / "checkpoint.h5").exists() and run_state(out) in ("missing", "incomplete")
+    )

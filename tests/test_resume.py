@@ -201,6 +201,47 @@ def test_resume_partial_run_continues(finished, partial, tmp_path, device):
     assert res.metrics == finished.metrics
 
 
+def _datasets(path: Path) -> dict[str, np.ndarray]:
+    """Every dataset of an HDF5 file: path -> values."""
+    out: dict[str, np.ndarray] = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda name, obj: out.update({name: obj[...]}) if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def test_resume_in_deposition_continues_exactly(finished, tmp_path, device):
+    """Reference: the uninterrupted run. Runs killed in each of the three settling stages of the deposition
+    (after a periodic deposition checkpoint in stage 1 at t = 0.05 s, in stage 2 at t = 0.15 s, and at the
+    checkpoint that starts stage 3) resume from that checkpoint and end with every dataset of prepared.h5 and
+    result.h5, the metrics and each stage's simulated time, kinetic/potential ratio, convergence and failure
+    count equal to the uninterrupted run's: bitwise (NaN = NaN in the empty cells of the velocity fields), since
+    CPU runs are deterministic and the deposition checkpoint holds the state, the contact arrays and the stage's
+    start time and counters. Before the resume the directory is "partial" and the checkpoint says where it is."""
+    ref_prep, ref_res = _datasets(finished.out / "prepared.h5"), _datasets(finished.out / "result.h5")
+    ref_stages = finished.summary["preparation"]["stages"]
+    seen = set()
+    for k in (2, 9, 10):
+        out = tmp_path / f"k{k}"
+        with pytest.raises(RunAborted, match="deposition checkpoints"):
+            run(_tiny(device), out=out, device=device, progress=False, abort_after_deposition_checkpoints=k)
+        meta = read_checkpoint_meta(out / "checkpoint.h5")
+        assert meta["phase"] == "deposition" and run_state(out) == "partial"
+        seen.add(meta["stage"])
+        res = run(_tiny(device), out=out, device=device, progress=False, resume=True)
+        assert res.summary["run"]["resumed"] is True
+        assert res.metrics == finished.metrics
+        for ref, got in ((ref_prep, _datasets(out / "prepared.h5")), (ref_res, _datasets(out / "result.h5"))):
+            assert sorted(got) == sorted(ref)
+            for name, v in ref.items():
+                assert np.array_equal(got[name], v, equal_nan=True), (k, name)
+        stages = res.summary["preparation"]["stages"]
+        for a, b in zip(stages, ref_stages, strict=True):
+            assert {key: a[key] for key in a if key != "wall_time_s"} == {
+                key: b[key] for key in b if key != "wall_time_s"
+            }
+    assert seen == {0, 1, 2}  # one checkpoint in each stage
+
+
 def test_resume_after_final_checkpoint(finished, tmp_path, device):
     """Reference: the uninterrupted run. A run killed after its last checkpoint but before summary.json (a copy
     of the finished run without it: the final checkpoint, marked with its stop reason; and the same without the

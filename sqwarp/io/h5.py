@@ -151,7 +151,10 @@ CHECKPOINT_DATASETS: dict[str, DatasetDoc] = {
     "v": DatasetDoc("m/s", "velocity of the centre of mass", "(N, 3)", "float32"),
     "w": DatasetDoc("rad/s", "angular velocity, world frame", "(N, 3)", "float32"),
     "sample_pairs": DatasetDoc(
-        "1", "particle indices of the touching pairs at the checkpoint's sample", "(K, 2)", "int64"
+        "1",
+        "particle indices of the touching pairs at the checkpoint's sample (collapse checkpoints)",
+        "(K, 2)",
+        "int64",
     ),
     "state/*": DatasetDoc(
         "various", "particle state array by name (State.state_dict: x, x_res, q, v, w, ...)", "(N, ...)", "..."

@@ -93,25 +93,79 @@ class Prepared:
     report: dict = field(default_factory=dict)
 
 
-def _settle(
-    solver, state, cfg: Config, stage: str, progress: Callable | None, chunk: int
-) -> dict[str, float | bool | str]:
+STAGE_NAMES = (
+    "settle (locked, frictionless)",
+    "settle after trim (locked, frictionless)",
+    "settle (free, frictional)",
+)
+"""The three settling stages of :func:`deposit`, in order (the ``stage`` names of its progress and report)."""
+
+
+@dataclass
+class DepositionPoint:
+    """Where a deposition stands: what a deposition checkpoint holds besides the state and contact arrays, and
+    the system it is running. :func:`deposit` passes one to its ``hook`` at the start of each stage and after
+    every settling chunk that does not end the stage; a deposition resumed from such a point
+    (:class:`DepositionResume`) ends bitwise in the state of the uninterrupted one (CPU, or CUDA in
+    deterministic mode)."""
+
+    stage: int
+    """Index of the running stage in :data:`STAGE_NAMES` (0, 1, 2)."""
+    stage_t0: float
+    """Simulated time at the start of the stage [s] (``state.time`` then)."""
+    stage_f0: int
+    """Narrow-phase failures counted before the stage began (the stage reports its own)."""
+    stage_wall_s: float
+    """Wall time of the stage so far, earlier sessions of a resumed deposition included [s]."""
+    stages: list[dict]
+    """Reports of the finished stages."""
+    n0: int
+    """Particles generated on the lattice (before the trim)."""
+    stage_start: bool
+    """True at the start of a stage (nothing of it simulated yet in this session)."""
+    model: Model
+    state: object
+    solver: object
+
+
+@dataclass
+class DepositionResume:
+    """A deposition to continue from a :class:`DepositionPoint` saved earlier: the point's fields, the particle
+    state (host arrays), the pair-list capacity, and ``restore(state, solver)``, which loads the saved state,
+    time, contact arrays and counters into the rebuilt system (the caller's checkpoint format)."""
+
+    stage: int
+    stage_t0: float
+    stage_f0: int
+    stage_wall_s: float
+    stages: list[dict]
+    n0: int
+    x: np.ndarray
+    q: np.ndarray
+    v: np.ndarray
+    w: np.ndarray
+    capacity: int
+    restore: Callable[[object, object], None]
+
+
+def _settle(point: DepositionPoint, cfg: Config, progress: Callable | None, hook: Callable | None, chunk: int) -> dict:
+    """Run the point's stage to equilibrium (module docstring) in chunks of ``chunk`` steps; ``hook(point)``
+    after every chunk that does not end the stage. Returns the stage's report."""
     from sqwarp.kernels.integrate import energies
 
+    solver, state = point.solver, point.state
     dep = cfg.sections["deposition"]
     dt = solver.dt
-    t0 = state.time
-    t_start = time.perf_counter()
-    ratio = math.inf
+    stage = STAGE_NAMES[point.stage]
+    t_start = time.perf_counter() - point.stage_wall_s  # wall time of earlier sessions counts for the stage
     converged = False
-    f0 = solver.diagnostics.narrow_failures
     while True:
         solver.simulate(state, chunk)
         e = energies(solver.model, state, solver.deterministic)
         ke = e["kinetic_translational"] + e["kinetic_rotational"]
         pe = max(e["potential"], 1e-300)
         ratio = ke / pe
-        elapsed = state.time - t0
+        elapsed = state.time - point.stage_t0
         if progress is not None:
             progress(stage, elapsed, dep["max_time"], ratio)
         if elapsed >= dep["min_time"] and ratio < dep["ke_ratio"]:
@@ -119,14 +173,28 @@ def _settle(
             break
         if elapsed >= dep["max_time"] - 0.5 * dt:
             break
+        if hook is not None:
+            point.stage_wall_s = time.perf_counter() - t_start
+            point.stage_start = False
+            hook(point)
     return {
         "stage": stage,
-        "time": state.time - t0,
+        "time": state.time - point.stage_t0,
         "ke_ratio": ratio,
         "converged": converged,
         "wall_time_s": time.perf_counter() - t_start,
-        "narrow_failures": solver.diagnostics.narrow_failures - f0,
+        "narrow_failures": solver.diagnostics.narrow_failures - point.stage_f0,
     }
+
+
+def _next_stage(point: DepositionPoint, model: Model, state, solver) -> None:
+    """Move ``point`` to the start of its next stage, run by the given system."""
+    point.stage += 1
+    point.stage_t0 = state.time
+    point.stage_f0 = solver.diagnostics.narrow_failures
+    point.stage_wall_s = 0.0
+    point.stage_start = True
+    point.model, point.state, point.solver = model, state, solver
 
 
 def build_system(
@@ -161,13 +229,115 @@ def build_system(
     return model, state, solver
 
 
-def deposit(cfg: Config, device: str, progress: Callable | None = None) -> Prepared:
+def deposit(
+    cfg: Config,
+    device: str,
+    progress: Callable | None = None,
+    hook: Callable[[DepositionPoint], None] | None = None,
+    resume: DepositionResume | None = None,
+) -> Prepared:
     """Prepare the column (module docstring). Returns the settled state and a report with the stage times,
-    final kinetic/potential ratios, the particle count, packing fraction and long-axis orientation histogram."""
+    final kinetic/potential ratios, the particle count, packing fraction and long-axis orientation histogram.
+
+    Args:
+        progress: ``progress(stage, t, t_max, ke_ratio)`` after every settling chunk (``stage`` one of
+            :data:`STAGE_NAMES`, ``t`` the stage's simulated time [s]).
+        hook: ``hook(point)`` at the start of each stage and after every chunk that does not end its stage
+            (:class:`DepositionPoint`: e.g. to write a checkpoint; it may raise to stop the deposition there).
+        resume: continue a deposition from a saved point instead of generating the particles.
+    """
     from sqwarp.metrics import axis_extents, long_axis_angles, orientation_histogram
-    from sqwarp.scene.packing import lattice_capacity, lattice_pack
 
     shape = column_shape(cfg)
+    Ly = cfg.sections["domain"]["size"][1]
+    tube = cfg.sections["run"]["kind"] == "tube"
+    height = cfg.sections["tube"]["height"] if tube else cfg.sections["column"]["height"]
+    run_mat = material_from_config(cfg)
+    frictionless = replace(run_mat, friction=0.0, wall_friction=0.0)
+    chunk = max(1, int(round(0.01 / cfg.sections["time"]["dt"])))
+    if resume is None:
+        x, q = _generate(cfg, shape)
+        zeros = np.zeros_like(x)
+        model, state, solver = build_system(
+            cfg, [shape] * len(x), x, q, zeros, zeros, device, material=frictionless, lock=True
+        )
+        point = DepositionPoint(
+            0, state.time, solver.diagnostics.narrow_failures, 0.0, [], len(x), True, model, state, solver
+        )
+    else:
+        r = resume
+        # stages 0 and 1 run frictionless with rotations locked, stage 2 with the run's material, unlocked
+        material, lock = (frictionless, True) if r.stage < 2 else (run_mat, False)
+        model, state, solver = build_system(
+            cfg, [shape] * len(r.x), r.x, r.q, r.v, r.w, device, material=material, lock=lock, capacity=r.capacity
+        )
+        r.restore(state, solver)
+        point = DepositionPoint(
+            r.stage, r.stage_t0, r.stage_f0, r.stage_wall_s, list(r.stages), r.n0, False, model, state, solver
+        )
+    if point.stage == 0:
+        if hook is not None and point.stage_start:
+            hook(point)
+        point.stages.append(_settle(point, cfg, progress, hook, chunk))
+        # trim to the target height: delete particles whose top is above it
+        x = point.state.x.numpy().astype(np.float64)
+        q = point.state.q.numpy().astype(np.float64)
+        semi = np.tile([shape.a, shape.b, shape.c], (len(x), 1))
+        expo = np.tile([shape.m, shape.n], (len(x), 1))
+        top = x[:, 2] + axis_extents(q, semi, expo)[:, 2]
+        keep = top <= height
+        x, q = x[keep], q[keep]
+        if len(x) == 0:
+            raise RuntimeError("no particle left below the target height after the first settling stage")
+        zeros = np.zeros_like(x)
+        _next_stage(
+            point, *build_system(cfg, [shape] * len(x), x, q, zeros, zeros, device, material=frictionless, lock=True)
+        )
+    if point.stage == 1:
+        if hook is not None and point.stage_start:
+            hook(point)
+        point.stages.append(_settle(point, cfg, progress, hook, chunk))
+        # unlock rotation, friction to its run value
+        model, state, solver = point.model, point.state, point.solver
+        model.material = run_mat
+        model.lock_rotation = False
+        solver.update_material()
+        _next_stage(point, model, state, solver)
+    if hook is not None and point.stage_start:
+        hook(point)
+    point.stages.append(_settle(point, cfg, progress, hook, chunk))
+    state = point.state
+    x = state.x.numpy().astype(np.float64)
+    q = state.q.numpy().astype(np.float64)
+    v = state.v.numpy().astype(np.float64)
+    w = state.w.numpy().astype(np.float64)
+    n = len(x)
+    semi = np.tile([shape.a, shape.b, shape.c], (n, 1))
+    expo = np.tile([shape.m, shape.n], (n, 1))
+    ext = axis_extents(q, semi, expo)
+    H_c = float(np.max(x[:, 2] + ext[:, 2]))
+    Rt = 0.5 * cfg.sections["tube"]["diameter"]
+    footprint = math.pi * Rt**2 if tube else cfg.sections["column"]["length"] * Ly
+    phi = n * shape.volume / (footprint * H_c)
+    ang = long_axis_angles(q, semi)
+    counts, edges = orientation_histogram(ang)
+    stages = point.stages
+    report = {
+        "particles_generated": point.n0,
+        "particle_count": n,
+        "column_top": H_c,
+        "packing_fraction": phi,
+        "orientation_histogram_deg": {"counts": counts.tolist(), "edges": edges.tolist()},
+        "stages": stages,
+        "narrow_failures": int(sum(s["narrow_failures"] for s in stages)),
+    }
+    return Prepared(x=x, q=q, v=v, w=w, report=report)
+
+
+def _generate(cfg: Config, shape) -> tuple[np.ndarray, np.ndarray]:
+    """Step 1 of the module docstring: the lattice particles' positions and quaternions (host, float64)."""
+    from sqwarp.scene.packing import lattice_capacity, lattice_pack
+
     Lx, Ly, _ = cfg.sections["domain"]["size"]
     rng = np.random.default_rng(cfg.sections["run"]["seed"])
     tube = cfg.sections["run"]["kind"] == "tube"
@@ -204,54 +374,4 @@ def deposit(cfg: Config, device: str, progress: Callable | None = None) -> Prepa
         r = np.hypot(x[:, 0] - 0.5 * Lx, x[:, 1] - 0.5 * Ly)
         inside = r + shape.bounding_radius <= Rt
         x, q = x[inside], q[inside]
-    x, q = x[:n_target], q[:n_target]
-    n0 = len(x)
-    zeros = np.zeros_like(x)
-    run_mat = material_from_config(cfg)
-    frictionless = replace(run_mat, friction=0.0, wall_friction=0.0)
-    chunk = max(1, int(round(0.01 / cfg.sections["time"]["dt"])))
-    stages = []
-    model, state, solver = build_system(cfg, [shape] * n0, x, q, zeros, zeros, device, material=frictionless, lock=True)
-    stages.append(_settle(solver, state, cfg, "settle (locked, frictionless)", progress, chunk))
-    # trim to the target height: delete particles whose top is above it
-    x = state.x.numpy().astype(np.float64)
-    q = state.q.numpy().astype(np.float64)
-    semi = np.tile([shape.a, shape.b, shape.c], (len(x), 1))
-    expo = np.tile([shape.m, shape.n], (len(x), 1))
-    top = x[:, 2] + axis_extents(q, semi, expo)[:, 2]
-    keep = top <= height
-    x, q = x[keep], q[keep]
-    n = len(x)
-    if n == 0:
-        raise RuntimeError("no particle left below the target height after the first settling stage")
-    model, state, solver = build_system(
-        cfg, [shape] * n, x, q, np.zeros_like(x), np.zeros_like(x), device, material=frictionless, lock=True
-    )
-    stages.append(_settle(solver, state, cfg, "settle after trim (locked, frictionless)", progress, chunk))
-    # unlock rotation, friction to its run value
-    model.material = run_mat
-    model.lock_rotation = False
-    solver.update_material()
-    stages.append(_settle(solver, state, cfg, "settle (free, frictional)", progress, chunk))
-    x = state.x.numpy().astype(np.float64)
-    q = state.q.numpy().astype(np.float64)
-    v = state.v.numpy().astype(np.float64)
-    w = state.w.numpy().astype(np.float64)
-    semi = semi[: len(x)]
-    expo = expo[: len(x)]
-    ext = axis_extents(q, semi, expo)
-    H_c = float(np.max(x[:, 2] + ext[:, 2]))
-    footprint = math.pi * Rt**2 if tube else cfg.sections["column"]["length"] * Ly
-    phi = n * shape.volume / (footprint * H_c)
-    ang = long_axis_angles(q, semi)
-    counts, edges = orientation_histogram(ang)
-    report = {
-        "particles_generated": n0,
-        "particle_count": n,
-        "column_top": H_c,
-        "packing_fraction": phi,
-        "orientation_histogram_deg": {"counts": counts.tolist(), "edges": edges.tolist()},
-        "stages": stages,
-        "narrow_failures": int(sum(s["narrow_failures"] for s in stages)),
-    }
-    return Prepared(x=x, q=q, v=v, w=w, report=report)
+    return x[:n_target], q[:n_target]
