@@ -246,12 +246,7 @@ def deposit(
             (:class:`DepositionPoint`: e.g. to write a checkpoint; it may raise to stop the deposition there).
         resume: continue a deposition from a saved point instead of generating the particles.
     """
-    from sqwarp.metrics import axis_extents, long_axis_angles, orientation_histogram
-
     shape = column_shape(cfg)
-    Ly = cfg.sections["domain"]["size"][1]
-    tube = cfg.sections["run"]["kind"] == "tube"
-    height = cfg.sections["tube"]["height"] if tube else cfg.sections["column"]["height"]
     run_mat = material_from_config(cfg)
     frictionless = replace(run_mat, friction=0.0, wall_friction=0.0)
     chunk = max(1, int(round(0.01 / cfg.sections["time"]["dt"])))
@@ -279,16 +274,7 @@ def deposit(
         if hook is not None and point.stage_start:
             hook(point)
         point.stages.append(_settle(point, cfg, progress, hook, chunk))
-        # trim to the target height: delete particles whose top is above it
-        x = point.state.x.numpy().astype(np.float64)
-        q = point.state.q.numpy().astype(np.float64)
-        semi = np.tile([shape.a, shape.b, shape.c], (len(x), 1))
-        expo = np.tile([shape.m, shape.n], (len(x), 1))
-        top = x[:, 2] + axis_extents(q, semi, expo)[:, 2]
-        keep = top <= height
-        x, q = x[keep], q[keep]
-        if len(x) == 0:
-            raise RuntimeError("no particle left below the target height after the first settling stage")
+        x, q = _trim(cfg, shape, point.state)
         zeros = np.zeros_like(x)
         _next_stage(
             point, *build_system(cfg, [shape] * len(x), x, q, zeros, zeros, device, material=frictionless, lock=True)
@@ -306,30 +292,49 @@ def deposit(
     if hook is not None and point.stage_start:
         hook(point)
     point.stages.append(_settle(point, cfg, progress, hook, chunk))
-    state = point.state
+    return _prepared(cfg, shape, point)
+
+
+def _trim(cfg: Config, shape, state) -> tuple[np.ndarray, np.ndarray]:
+    """Step 3's trim: the positions and quaternions (host, float64) of the particles whose top is at or below the
+    target height (``column.height``, or ``tube.height``)."""
+    from sqwarp.metrics import axis_extents
+
+    tube = cfg.sections["run"]["kind"] == "tube"
+    height = cfg.sections["tube"]["height"] if tube else cfg.sections["column"]["height"]
     x = state.x.numpy().astype(np.float64)
     q = state.q.numpy().astype(np.float64)
-    v = state.v.numpy().astype(np.float64)
-    w = state.w.numpy().astype(np.float64)
+    semi = np.tile([shape.a, shape.b, shape.c], (len(x), 1))
+    expo = np.tile([shape.m, shape.n], (len(x), 1))
+    keep = x[:, 2] + axis_extents(q, semi, expo)[:, 2] <= height
+    if not keep.any():
+        raise RuntimeError("no particle left below the target height after the first settling stage")
+    return x[keep], q[keep]
+
+
+def _prepared(cfg: Config, shape, point: DepositionPoint) -> Prepared:
+    """The settled column of a finished deposition: host state (float64) and the report of :func:`deposit`."""
+    from sqwarp.metrics import axis_extents, long_axis_angles, orientation_histogram
+
+    state = point.state
+    x, q, v, w = (a.numpy().astype(np.float64) for a in (state.x, state.q, state.v, state.w))
     n = len(x)
     semi = np.tile([shape.a, shape.b, shape.c], (n, 1))
     expo = np.tile([shape.m, shape.n], (n, 1))
-    ext = axis_extents(q, semi, expo)
-    H_c = float(np.max(x[:, 2] + ext[:, 2]))
-    Rt = 0.5 * cfg.sections["tube"]["diameter"]
-    footprint = math.pi * Rt**2 if tube else cfg.sections["column"]["length"] * Ly
-    phi = n * shape.volume / (footprint * H_c)
-    ang = long_axis_angles(q, semi)
-    counts, edges = orientation_histogram(ang)
-    stages = point.stages
+    H_c = float(np.max(x[:, 2] + axis_extents(q, semi, expo)[:, 2]))
+    if cfg.sections["run"]["kind"] == "tube":
+        footprint = math.pi * (0.5 * cfg.sections["tube"]["diameter"]) ** 2
+    else:
+        footprint = cfg.sections["column"]["length"] * cfg.sections["domain"]["size"][1]
+    counts, edges = orientation_histogram(long_axis_angles(q, semi))
     report = {
         "particles_generated": point.n0,
         "particle_count": n,
         "column_top": H_c,
-        "packing_fraction": phi,
+        "packing_fraction": n * shape.volume / (footprint * H_c),
         "orientation_histogram_deg": {"counts": counts.tolist(), "edges": edges.tolist()},
-        "stages": stages,
-        "narrow_failures": int(sum(s["narrow_failures"] for s in stages)),
+        "stages": point.stages,
+        "narrow_failures": int(sum(st["narrow_failures"] for st in point.stages)),
     }
     return Prepared(x=x, q=q, v=v, w=w, report=report)
 
