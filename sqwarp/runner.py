@@ -83,10 +83,10 @@ class RunInterrupted(KeyboardInterrupt):
 class _DeferredInterrupt:
     """Context of the deposition and the collapse loop of :func:`run`: a first Ctrl-C (SIGINT) only sets
     ``requested``, and the run writes a checkpoint at the end of the current block (settling chunk in deposition)
-    and raises :class:`RunInterrupted`, so the checkpoint
-    holds a consistent state; a second Ctrl-C raises :class:`KeyboardInterrupt` at once (the previous checkpoint
-    stays). Active only in the main thread and where SIGINT has Python's default handler (the handler is restored
-    on exit); elsewhere ``requested`` stays False and Ctrl-C behaves as it did before."""
+    and raises :class:`RunInterrupted`, so the checkpoint holds a consistent state; a second Ctrl-C raises
+    :class:`KeyboardInterrupt` at once (the previous checkpoint stays). Active only in the main thread and where
+    SIGINT has Python's default handler (the handler is restored on exit); elsewhere ``requested`` stays False and
+    Ctrl-C behaves as it did before."""
 
     def __init__(self) -> None:
         self.requested = False
