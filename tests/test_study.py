@@ -212,6 +212,34 @@ def test_slim_copy_is_a_finished_study(tiny_study, tmp_path):
     assert not list((tmp_path / "slim" / "runs").rglob("checkpoint.h5"))
 
 
+def test_per_gpu_table(tmp_path):
+    """bench/per_gpu_table.py on two hand-made passes. Reference: the arithmetic of its docstring, by hand: the
+    K = 1 pass's runs took 30 (the first, compiling), 10 and 12 s, so t_1 = 11 s; the K = 3 pass ran 3 runs in a
+    15 s makespan, so the gain is 3 x 11 / 15 = 2.2 and the rate 720 runs per hour (float round-off only: rel 1e-12).
+    Only finished rows count, and the makespan is read from study_gpu.sh's last "study exit" line."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    import per_gpu_table
+
+    fields = ["case", "seed", "status", "wall_time_s", "device"]
+    for k, rows in (
+        (1, [(1, "done", 30.0), (2, "done", 10.0), (3, "done", 12.0)]),
+        (3, [(1, "done", 15.0), (2, "done", 14.0), (3, "done", 13.0), (4, "pending", "")]),
+    ):
+        d = tmp_path / f"k{k}"
+        d.mkdir()
+        lines = [",".join(fields)] + [f"short_A1_B2,{seed},{st},{w},GPU" for seed, st, w in rows]
+        (d / "study.csv").write_text("\n".join(lines) + "\n")
+        (d / "study.log").write_text(f"study exit 130 after 99 s\nstudy exit 0 after {45 if k == 1 else 15} s\n")
+    passes = {k: per_gpu_table.pass_record(tmp_path / f"k{k}", tmp_path / f"k{k}" / "study.log") for k in (1, 3)}
+    t = per_gpu_table.table(passes)
+    assert t["t_1_s"] == pytest.approx(11.0, rel=1e-12)
+    k3 = t["passes"]["3"]
+    assert k3["runs"] == 3 and k3["makespan_s"] == 15.0
+    assert k3["gain_vs_one_at_a_time"] == pytest.approx(2.2, rel=1e-12)
+    assert k3["runs_per_hour"] == pytest.approx(720.0, rel=1e-12)
+    assert t["passes"]["1"]["gain_vs_one_at_a_time"] is None
+
+
 def test_study_refuses_a_directory_of_another_config(tiny_study, tmp_path, capsys):
     """A study directory whose runs were made with another config (here case mu0.6 asked again with friction 0.5) is
     refused before anything runs (exit 2), naming the case, the seed and the key; the runs are untouched."""
