@@ -23,7 +23,7 @@ import os
 import shutil
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -543,6 +543,28 @@ def run_state_arrays(state, solver) -> dict[str, np.ndarray]:
     return out
 
 
+def _checkpoint_arrays(state, solver) -> dict[str, np.ndarray]:
+    """A checkpoint's arrays: :func:`run_state_arrays` and the particle state as ``x``, ``q``, ``v``, ``w``."""
+    arrays = run_state_arrays(state, solver)
+    arrays.update({"x": state.x.numpy(), "q": state.q.numpy(), "v": state.v.numpy(), "w": state.w.numpy()})
+    return arrays
+
+
+def _restore(ck_path: Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], state, solver) -> None:
+    """Load a checkpoint's arrays, time and narrow-phase counters into a system rebuilt for it.
+
+    Raises:
+        RunDirError: the arrays do not match this version's (a checkpoint of another layout).
+    """
+    try:
+        load_run_state(arrays, state, solver)
+    except ValueError:
+        raise RunDirError(_OTHER_VERSION.format(ck_path)) from None
+    solver.diagnostics.narrow_failures = int(meta["narrow_failures"])
+    solver.diagnostics.narrow_fallbacks = int(meta["narrow_fallbacks"])
+    state.time = float(meta["time"])
+
+
 def load_run_state(arrays: Mapping[str, np.ndarray], state, solver) -> None:
     """Restore :func:`run_state_arrays`' arrays into ``state`` and the solver's control and contacts.
 
@@ -567,13 +589,7 @@ def _restore_checkpoint(cfg: Config, device: str, ck_path: Path, arrays: Mapping
     model, state, solver = _build_collapse(
         cfg, device, arrays["x"], arrays["q"], arrays["v"], arrays["w"], capacity=int(meta["capacity"])
     )
-    try:
-        load_run_state(arrays, state, solver)
-    except ValueError:
-        raise RunDirError(_OTHER_VERSION.format(ck_path)) from None
-    solver.diagnostics.narrow_failures = int(meta["narrow_failures"])
-    solver.diagnostics.narrow_fallbacks = int(meta["narrow_fallbacks"])
-    state.time = float(meta["time"])
+    _restore(ck_path, arrays, meta, state, solver)
     pairs = arrays.get("sample_pairs")
     return model, state, solver, int(meta["step"]), meta, pairs
 
@@ -586,33 +602,18 @@ _OTHER_VERSION = (
 
 def _deposition_resume(ck_path: Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]):
     """The :class:`~sqwarp.scene.column.DepositionResume` of a deposition checkpoint (:func:`_deposition_hook`)."""
-    from sqwarp.scene.column import DepositionResume
+    from sqwarp.scene.column import DepositionProgress, DepositionResume
 
     if not {"x", "q", "v", "w"} <= set(arrays):
         raise RunDirError(_OTHER_VERSION.format(ck_path))
-
-    def restore(state, solver) -> None:
-        try:
-            load_run_state(arrays, state, solver)
-        except ValueError:
-            raise RunDirError(_OTHER_VERSION.format(ck_path)) from None
-        solver.diagnostics.narrow_failures = int(meta["narrow_failures"])
-        solver.diagnostics.narrow_fallbacks = int(meta["narrow_fallbacks"])
-        state.time = float(meta["time"])
-
     return DepositionResume(
-        stage=int(meta["stage"]),
-        stage_t0=float(meta["stage_t0"]),
-        stage_f0=int(meta["stage_f0"]),
-        stage_wall_s=float(meta["stage_wall_s"]),
-        stages=list(meta["stages"]),
-        n0=int(meta["n0"]),
+        progress=DepositionProgress(**{f.name: meta[f.name] for f in fields(DepositionProgress)}),
         x=arrays["x"],
         q=arrays["q"],
         v=arrays["v"],
         w=arrays["w"],
         capacity=int(meta["capacity"]),
-        restore=restore,
+        restore=lambda state, solver: _restore(ck_path, arrays, meta, state, solver),
     )
 
 
@@ -621,6 +622,7 @@ def _deposition_hook(cfg: Config, outp: Path, sigint, t_wall0: float, wall_befor
     ``output.checkpoint_interval`` of a stage's simulated time and on Ctrl-C (then :class:`RunInterrupted`), so
     a run killed in deposition resumes from its last settling chunk there, exactly."""
     from sqwarp.io.h5 import write_checkpoint
+    from sqwarp.scene.column import DepositionProgress
 
     interval, dt = cfg.sections["output"]["checkpoint_interval"], cfg.sections["time"]["dt"]
     last = {"time": -math.inf, "count": 0}
@@ -629,24 +631,17 @@ def _deposition_hook(cfg: Config, outp: Path, sigint, t_wall0: float, wall_befor
         state, solver = point.state, point.solver
         due = point.stage_start or state.time - last["time"] >= interval - 0.5 * dt or sigint.requested
         if due:
-            arrays = run_state_arrays(state, solver)
-            arrays.update({"x": state.x.numpy(), "q": state.q.numpy(), "v": state.v.numpy(), "w": state.w.numpy()})
             meta = {
                 "phase": "deposition",
                 "time": state.time,
-                "stage": point.stage,
-                "stage_t0": point.stage_t0,
-                "stage_f0": point.stage_f0,
-                "stage_wall_s": point.stage_wall_s,
-                "stages": point.stages,
-                "n0": point.n0,
+                **{f.name: getattr(point, f.name) for f in fields(DepositionProgress)},
                 "capacity": solver.pairs.capacity,
                 "narrow_failures": solver.diagnostics.narrow_failures,
                 "narrow_fallbacks": solver.diagnostics.narrow_fallbacks,
                 "config": cfg.to_toml(),  # the run's own resolved config: a resume must give the same
                 "wall_time_s": wall_before + (time.perf_counter() - t_wall0),  # over all sessions, to here
             }
-            write_checkpoint(outp / "checkpoint.h5", arrays, meta)
+            write_checkpoint(outp / "checkpoint.h5", _checkpoint_arrays(state, solver), meta)
             last["time"] = state.time
             last["count"] += 1
             if abort_after is not None and last["count"] >= abort_after:
@@ -967,8 +962,7 @@ class _Recorder:
 
         p = self.p
         state, solver = p.state, p.solver
-        arrays = run_state_arrays(state, solver)
-        arrays.update({"x": state.x.numpy(), "q": state.q.numpy(), "v": state.v.numpy(), "w": state.w.numpy()})
+        arrays = _checkpoint_arrays(state, solver)
         arrays["sample_pairs"] = self.pairs
         meta = {
             "phase": "collapse",

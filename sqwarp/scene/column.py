@@ -102,12 +102,9 @@ STAGE_NAMES = (
 
 
 @dataclass
-class DepositionPoint:
-    """Where a deposition stands: what a deposition checkpoint holds besides the state and contact arrays, and
-    the system it is running. :func:`deposit` passes one to its ``hook`` at the start of each stage and after
-    every settling chunk that does not end the stage; a deposition resumed from such a point
-    (:class:`DepositionResume`) ends bitwise in the state of the uninterrupted one (CPU, or CUDA in
-    deterministic mode)."""
+class DepositionProgress:
+    """Where a deposition stands: what a deposition checkpoint holds besides the state and contact arrays (JSON
+    values)."""
 
     stage: int
     """Index of the running stage in :data:`STAGE_NAMES` (0, 1, 2)."""
@@ -121,6 +118,15 @@ class DepositionPoint:
     """Reports of the finished stages."""
     n0: int
     """Particles generated on the lattice (before the trim)."""
+
+
+@dataclass
+class DepositionPoint(DepositionProgress):
+    """A deposition's progress and the system running it. :func:`deposit` passes one to its ``hook`` at the start
+    of each stage and after every settling chunk that does not end the stage; a deposition resumed from its
+    progress (:class:`DepositionResume`) ends bitwise in the state of the uninterrupted one (CPU, or CUDA in
+    deterministic mode)."""
+
     stage_start: bool
     """True at the start of a stage (nothing of it simulated yet in this session)."""
     model: Model
@@ -130,16 +136,11 @@ class DepositionPoint:
 
 @dataclass
 class DepositionResume:
-    """A deposition to continue from a :class:`DepositionPoint` saved earlier: the point's fields, the particle
-    state (host arrays), the pair-list capacity, and ``restore(state, solver)``, which loads the saved state,
-    time, contact arrays and counters into the rebuilt system (the caller's checkpoint format)."""
+    """A deposition to continue from a saved :class:`DepositionProgress`: the progress, the particle state (host
+    arrays), the pair-list capacity, and ``restore(state, solver)``, which loads the saved state, time, contact
+    arrays and counters into the rebuilt system (the caller's checkpoint format)."""
 
-    stage: int
-    stage_t0: float
-    stage_f0: int
-    stage_wall_s: float
-    stages: list[dict]
-    n0: int
+    progress: DepositionProgress
     x: np.ndarray
     q: np.ndarray
     v: np.ndarray
@@ -262,14 +263,13 @@ def deposit(
     else:
         r = resume
         # stages 0 and 1 run frictionless with rotations locked, stage 2 with the run's material, unlocked
-        material, lock = (frictionless, True) if r.stage < 2 else (run_mat, False)
+        material, lock = (frictionless, True) if r.progress.stage < 2 else (run_mat, False)
         model, state, solver = build_system(
             cfg, [shape] * len(r.x), r.x, r.q, r.v, r.w, device, material=material, lock=lock, capacity=r.capacity
         )
         r.restore(state, solver)
-        point = DepositionPoint(
-            r.stage, r.stage_t0, r.stage_f0, r.stage_wall_s, list(r.stages), r.n0, False, model, state, solver
-        )
+        point = DepositionPoint(**vars(r.progress), stage_start=False, model=model, state=state, solver=solver)
+        point.stages = list(point.stages)
     if point.stage == 0:
         if hook is not None and point.stage_start:
             hook(point)
