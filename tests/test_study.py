@@ -10,9 +10,11 @@ each exactly once, the finished ones untouched).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -280,11 +282,12 @@ def _runs_state(out: Path) -> tuple[list[Path], list[Path]]:
     return done, partial
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, "twice"], ids=["SIGKILL", "SIGINT", "SIGINT-twice"])
 def test_killed_study_restarts_without_losing_work(tmp_path, sig):
     """The local executor killed (SIGKILL, as a scheduler would) or interrupted (SIGINT to its process group, as
-    Ctrl-C in a terminal) while one run is finished and another part-way: its worker processes end with it (no run
-    directory changes afterwards); on Ctrl-C the study exits 130 and records no failure. The same command again
+    Ctrl-C in a terminal; once, so the workers finish their block and checkpoint, or twice, so they stop at once)
+    while one run is finished and another part-way: its worker processes end with it (no run directory changes
+    afterwards); on Ctrl-C the study exits 130 and records no failure. The same command again
     skips the finished run (bytes unchanged), resumes the partial one from its checkpoint (its summary says
     resumed) and ends with every run exactly once in the table (the reference: the study's three (case, seed))."""
     body = 'seeds = [1, 2, 3]\n[[group]]\nname = "mu{friction}"\n[group.vary]\n"material.friction" = [0.5]\n'
@@ -293,7 +296,8 @@ def test_killed_study_restarts_without_losing_work(tmp_path, sig):
     (tmp_path / "base.toml").write_text(base.replace("min_time = 0.15", "min_time = 0.4"))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "sqwarp.cli", "study", str(p), "--out", str(out), "--device", "cpu"]
-    proc = subprocess.Popen([*cmd, "--workers", "2", "--quiet"], cwd=ROOT, start_new_session=True)
+    err = open(tmp_path / "study.err", "w+")  # noqa: SIM115 - read after the process ends
+    proc = subprocess.Popen([*cmd, "--workers", "2", "--quiet"], cwd=ROOT, start_new_session=True, stderr=err)
     t_end = time.time() + 240
     while time.time() < t_end:
         done, partial = _runs_state(out)
@@ -303,11 +307,18 @@ def test_killed_study_restarts_without_losing_work(tmp_path, sig):
         time.sleep(0.1)
     else:
         pytest.fail("no finished and partial run at the same time")
-    os.killpg(proc.pid, sig)
+    os.killpg(proc.pid, signal.SIGINT if sig == "twice" else sig)
+    if sig == "twice":
+        time.sleep(0.5)  # the study is waiting for its workers' checkpoints; the second Ctrl-C ends the wait
+        with contextlib.suppress(ProcessLookupError):  # unless they were quicker and the study is gone
+            os.killpg(proc.pid, signal.SIGINT)
     rc = proc.wait(timeout=120)
-    assert rc == (130 if sig == signal.SIGINT else -signal.SIGKILL)
-    if sig == signal.SIGINT:
+    assert rc == (-signal.SIGKILL if sig == signal.SIGKILL else 130)
+    if sig != signal.SIGKILL:
         assert not list((out / "logs").glob("*.failed.json"))
+        err.seek(0)
+        assert re.search(r"stopping: waiting for [12] running cases? to write a checkpoint", err.read())
+    err.close()
     time.sleep(1.5)
     snap = {f: (f.stat().st_mtime_ns, f.stat().st_size) for f in (out / "runs").rglob("*") if f.is_file()}
     time.sleep(2.0)
