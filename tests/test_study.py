@@ -282,6 +282,14 @@ def _runs_state(out: Path) -> tuple[list[Path], list[Path]]:
     return done, partial
 
 
+def _children(pid: int) -> list[int]:
+    """The process ids of ``pid``'s child processes (Linux /proc)."""
+    out = []
+    for t in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (t / "children").read_text().split()]
+    return out
+
+
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, "twice"], ids=["SIGKILL", "SIGINT", "SIGINT-twice"])
 def test_killed_study_restarts_without_losing_work(tmp_path, sig):
     """The local executor killed (SIGKILL, as a scheduler would) or interrupted (SIGINT to its process group, as
@@ -296,7 +304,7 @@ def test_killed_study_restarts_without_losing_work(tmp_path, sig):
     (tmp_path / "base.toml").write_text(base.replace("min_time = 0.15", "min_time = 0.4"))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "sqwarp.cli", "study", str(p), "--out", str(out), "--device", "cpu"]
-    err = open(tmp_path / "study.err", "w+")  # noqa: SIM115 - read after the process ends
+    err = open(tmp_path / "study.err", "w")  # noqa: SIM115 - closed after the process ends
     proc = subprocess.Popen([*cmd, "--workers", "2", "--quiet"], cwd=ROOT, start_new_session=True, stderr=err)
     t_end = time.time() + 240
     while time.time() < t_end:
@@ -307,17 +315,32 @@ def test_killed_study_restarts_without_losing_work(tmp_path, sig):
         time.sleep(0.1)
     else:
         pytest.fail("no finished and partial run at the same time")
-    os.killpg(proc.pid, signal.SIGINT if sig == "twice" else sig)
-    if sig == "twice":
-        time.sleep(0.5)  # the study is waiting for its workers' checkpoints; the second Ctrl-C ends the wait
-        with contextlib.suppress(ProcessLookupError):  # unless they were quicker and the study is gone
+    if sig == signal.SIGKILL:
+        os.killpg(proc.pid, sig)
+    else:
+        # the workers are held (SIGSTOP) while the Ctrl-C arrives, so the study is sure to find them running and
+        # to wait for them, whatever the scheduling: then either they go on (one Ctrl-C: they finish their block
+        # and checkpoint) or a second Ctrl-C ends the wait at once (they die with the study)
+        workers = _children(proc.pid)
+        for w in workers:
+            with contextlib.suppress(ProcessLookupError):  # one that has just ended
+                os.kill(w, signal.SIGSTOP)
+        os.killpg(proc.pid, signal.SIGINT)
+        wait_msg = re.compile(r"stopping: waiting for [12] running cases? to write a checkpoint")
+        t_end = time.time() + 30
+        while not wait_msg.search((tmp_path / "study.err").read_text()) and time.time() < t_end:
+            time.sleep(0.1)
+        assert wait_msg.search((tmp_path / "study.err").read_text()), "the study did not say it waits"
+        if sig == "twice":
             os.killpg(proc.pid, signal.SIGINT)
+        else:
+            for w in workers:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(w, signal.SIGCONT)
     rc = proc.wait(timeout=120)
     assert rc == (-signal.SIGKILL if sig == signal.SIGKILL else 130)
     if sig != signal.SIGKILL:
         assert not list((out / "logs").glob("*.failed.json"))
-        err.seek(0)
-        assert re.search(r"stopping: waiting for [12] running cases? to write a checkpoint", err.read())
     err.close()
     time.sleep(1.5)
     snap = {f: (f.stat().st_mtime_ns, f.stat().st_size) for f in (out / "runs").rglob("*") if f.is_file()}
