@@ -293,7 +293,8 @@ def _children(pid: int) -> list[int]:
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, "twice"], ids=["SIGKILL", "SIGINT", "SIGINT-twice"])
 def test_killed_study_restarts_without_losing_work(tmp_path, sig):
     """The local executor killed (SIGKILL, as a scheduler would) or interrupted (SIGINT to its process group, as
-    Ctrl-C in a terminal; once, so the workers finish their block and checkpoint, or twice, so they stop at once)
+    Ctrl-C in a terminal; once, so the workers finish their block and checkpoint, or twice, so the study stops at
+    once and its workers die with it)
     while one run is finished and another part-way: its worker processes end with it (no run directory changes
     afterwards); on Ctrl-C the study exits 130 and records no failure. The same command again
     skips the finished run (bytes unchanged), resumes the partial one from its checkpoint (its summary says
