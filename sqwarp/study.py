@@ -488,9 +488,6 @@ class LocalExecutor:
         else:
             n = workers or max(1, os.cpu_count() or 1)
             self.slots = [({"CUDA_VISIBLE_DEVICES": ""}, "cpu", "CPU") for _ in range(n)]
-        # on Ctrl-C, how long the running workers get to finish their block and write a checkpoint: None waits
-        # until they have (a CPU settling chunk can take minutes); a second Ctrl-C stops at once
-        self.stop_grace_s: float | None = None
         self.description = f"{len(self.slots)} local workers ({', '.join(sorted({s[2] for s in self.slots}))})"
 
     def map(self, tasks: Sequence[Task], on_done: Callable[[dict[str, Any]], None]) -> None:
@@ -516,9 +513,9 @@ class LocalExecutor:
                 while th.is_alive():
                     th.join(0.5)  # wake up for KeyboardInterrupt
         except KeyboardInterrupt:
-            # the workers got the same SIGINT: each finishes its block and writes a checkpoint; wait for that. A
-            # second Ctrl-C (which the workers also get: they stop at once) ends the wait; each run then resumes
-            # from its last checkpoint
+            # the workers got the same SIGINT: each finishes its block and writes a checkpoint; wait for that, however
+            # long (a CPU settling chunk can take minutes). A second Ctrl-C (which the workers also get: they stop
+            # at once) ends the wait; each run then resumes from its last checkpoint
             _STOPPING.set()
             running = sum(th.is_alive() for th in threads)
             if running:
@@ -527,10 +524,9 @@ class LocalExecutor:
                     "a checkpoint (Ctrl-C again to stop at once)\n"
                 )
                 sys.stderr.flush()
-            t_end = None if self.stop_grace_s is None else time.monotonic() + self.stop_grace_s
             for th in threads:
-                while th.is_alive() and (t_end is None or time.monotonic() < t_end):
-                    th.join(0.5 if t_end is None else min(0.5, max(0.0, t_end - time.monotonic())))
+                while th.is_alive():
+                    th.join(0.5)  # wake up for the second KeyboardInterrupt
             raise
 
 

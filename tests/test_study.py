@@ -282,11 +282,15 @@ def _runs_state(out: Path) -> tuple[list[Path], list[Path]]:
     return done, partial
 
 
-def _children(pid: int) -> list[int]:
-    """The process ids of ``pid``'s child processes (Linux /proc)."""
+def _workers(pid: int) -> list[int]:
+    """The process ids of the study ``pid``'s worker processes (Linux /proc): its children that run
+    ``worker_main``, not one just forked that has not yet exec'd (a copy of the study itself)."""
     out = []
     for t in Path(f"/proc/{pid}/task").iterdir():
-        out += [int(c) for c in (t / "children").read_text().split()]
+        for c in (t / "children").read_text().split():
+            with contextlib.suppress(OSError):
+                if b"worker_main" in Path(f"/proc/{c}/cmdline").read_bytes():
+                    out.append(int(c))
     return out
 
 
@@ -294,11 +298,11 @@ def _children(pid: int) -> list[int]:
 def test_killed_study_restarts_without_losing_work(tmp_path, sig):
     """The local executor killed (SIGKILL, as a scheduler would) or interrupted (SIGINT to its process group, as
     Ctrl-C in a terminal; once, so the workers finish their block and checkpoint, or twice, so the study stops at
-    once and its workers die with it)
-    while one run is finished and another part-way: its worker processes end with it (no run directory changes
-    afterwards); on Ctrl-C the study exits 130 and records no failure. The same command again
-    skips the finished run (bytes unchanged), resumes the partial one from its checkpoint (its summary says
-    resumed) and ends with every run exactly once in the table (the reference: the study's three (case, seed))."""
+    once and its workers die with it) while one run is finished and another part-way: its worker processes end
+    with it (no run directory changes afterwards); on Ctrl-C the study exits 130 and records no failure. The same
+    command again skips the finished run (bytes unchanged), resumes the partial one from its checkpoint (its
+    summary says resumed) and ends with every run exactly once in the table (the reference: the study's three
+    (case, seed))."""
     body = 'seeds = [1, 2, 3]\n[[group]]\nname = "mu{friction}"\n[group.vary]\n"material.friction" = [0.5]\n'
     p = _write_study(tmp_path, body)
     base = (tmp_path / "base.toml").read_text().replace("end_time = 0.15", "end_time = 0.4")
@@ -322,7 +326,7 @@ def test_killed_study_restarts_without_losing_work(tmp_path, sig):
         # the workers are held (SIGSTOP) while the Ctrl-C arrives, so the study is sure to find them running and
         # to wait for them, whatever the scheduling: then either they go on (one Ctrl-C: they finish their block
         # and checkpoint) or a second Ctrl-C ends the wait at once (they die with the study)
-        workers = _children(proc.pid)
+        workers = _workers(proc.pid)
         for w in workers:
             with contextlib.suppress(ProcessLookupError):  # one that has just ended
                 os.kill(w, signal.SIGSTOP)
