@@ -344,6 +344,13 @@ def _child_dies_with_parent() -> None:  # pragma: no cover - runs in the child b
         pass
 
 
+def _die_by_sigint(signum: int, frame: Any) -> None:  # pragma: no cover - ends the process
+    """SIGINT handler while the study waits for its workers: end the process by SIGINT at once."""
+    sys.stderr.flush()
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    os.kill(os.getpid(), signal.SIGINT)
+
+
 def _run_worker(task: Task, *, resume: bool, env: Mapping[str, str] | None, log) -> tuple[int, str]:
     """One attempt: run the task in a fresh Python process; returns (exit status, last lines of its output)."""
     spec = Path(task.log).with_suffix(".task.json")
@@ -518,6 +525,11 @@ class LocalExecutor:
             # at once) ends the wait; each run then resumes from its last checkpoint
             _STOPPING.set()
             running = sum(th.is_alive() for th in threads)
+            if running and threading.current_thread() is threading.main_thread():
+                # the second Ctrl-C ends the study at once, the way an unhandled Ctrl-C does (killed by SIGINT; a
+                # shell reports 130), rather than as an exception that unwinds through the study's cleanup: the
+                # workers (stopped or not) die with it (PR_SET_PDEATHSIG) and the next run rewrites the tables
+                signal.signal(signal.SIGINT, _die_by_sigint)
             if running:
                 sys.stderr.write(
                     f"\nstudy: stopping: waiting for {running} running case{'s' if running > 1 else ''} to write "

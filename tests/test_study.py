@@ -299,7 +299,8 @@ def test_killed_study_restarts_without_losing_work(tmp_path, sig):
     """The local executor killed (SIGKILL, as a scheduler would) or interrupted (SIGINT to its process group, as
     Ctrl-C in a terminal; once, so the workers finish their block and checkpoint, or twice, so the study stops at
     once and its workers die with it) while one run is finished and another part-way: its worker processes end
-    with it (no run directory changes afterwards); on Ctrl-C the study exits 130 and records no failure. The same
+    with it (no run directory changes afterwards); on one Ctrl-C the study exits 130, on two it dies by SIGINT
+    (the shell's 130), and records no failure. The same
     command again skips the finished run (bytes unchanged), resumes the partial one from its checkpoint (its
     summary says resumed) and ends with every run exactly once in the table (the reference: the study's three
     (case, seed))."""
@@ -343,7 +344,8 @@ def test_killed_study_restarts_without_losing_work(tmp_path, sig):
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(w, signal.SIGCONT)
     rc = proc.wait(timeout=120)
-    assert rc == (-signal.SIGKILL if sig == signal.SIGKILL else 130)
+    # one Ctrl-C: the study unwinds and exits 130; a second one ends it by SIGINT at once (a shell reports 130)
+    assert rc == {signal.SIGKILL: -signal.SIGKILL, signal.SIGINT: 130, "twice": -signal.SIGINT}[sig]
     if sig != signal.SIGKILL:
         assert not list((out / "logs").glob("*.failed.json"))
     err.close()
