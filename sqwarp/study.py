@@ -525,11 +525,12 @@ class LocalExecutor:
             # at once) ends the wait; each run then resumes from its last checkpoint
             _STOPPING.set()
             running = sum(th.is_alive() for th in threads)
+            previous = None
             if running and threading.current_thread() is threading.main_thread():
                 # the second Ctrl-C ends the study at once, the way an unhandled Ctrl-C does (killed by SIGINT; a
                 # shell reports 130), rather than as an exception that unwinds through the study's cleanup: the
                 # workers (stopped or not) die with it (PR_SET_PDEATHSIG) and the next run rewrites the tables
-                signal.signal(signal.SIGINT, _die_by_sigint)
+                previous = signal.signal(signal.SIGINT, _die_by_sigint)
             if running:
                 sys.stderr.write(
                     f"\nstudy: stopping: waiting for {running} running case{'s' if running > 1 else ''} to write "
@@ -538,7 +539,9 @@ class LocalExecutor:
                 sys.stderr.flush()
             for th in threads:
                 while th.is_alive():
-                    th.join(0.5)  # wake up for the second KeyboardInterrupt
+                    th.join(0.5)  # a second Ctrl-C ends the process in _die_by_sigint
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)  # a caller from Python gets its own Ctrl-C back
             raise
 
 
