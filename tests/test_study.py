@@ -300,10 +300,9 @@ def test_killed_study_restarts_without_losing_work(tmp_path, sig):
     Ctrl-C in a terminal; once, so the workers finish their block and checkpoint, or twice, so the study stops at
     once and its workers die with it) while one run is finished and another part-way: its worker processes end
     with it (no run directory changes afterwards); on one Ctrl-C the study exits 130, on two it dies by SIGINT
-    (the shell's 130), and records no failure. The same
-    command again skips the finished run (bytes unchanged), resumes the partial one from its checkpoint (its
-    summary says resumed) and ends with every run exactly once in the table (the reference: the study's three
-    (case, seed))."""
+    (the shell's 130), and records no failure. The same command again skips the finished run (bytes unchanged),
+    resumes the partial one from its checkpoint (its summary says resumed) and ends with every run exactly once in
+    the table (the reference: the study's three (case, seed))."""
     body = 'seeds = [1, 2, 3]\n[[group]]\nname = "mu{friction}"\n[group.vary]\n"material.friction" = [0.5]\n'
     p = _write_study(tmp_path, body)
     base = (tmp_path / "base.toml").read_text().replace("end_time = 0.15", "end_time = 0.4")
