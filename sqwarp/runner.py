@@ -22,13 +22,13 @@ import math
 import os
 import shutil
 import time
+import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 
 from sqwarp.config import Config, ConfigError, column_shape, load_config, particle_shapes
 

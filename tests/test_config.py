@@ -5,10 +5,10 @@ exits with status 2 and writes nothing (README, "Bad input and failures"; docs/c
 from __future__ import annotations
 
 import copy
+import tomllib
 from pathlib import Path
 
 import pytest
-import tomllib
 
 from sqwarp.cli import demo_config_text, main
 from sqwarp.config import ConfigError, load_config

@@ -5,9 +5,10 @@ removal, snapshot times checked against the stored frames, and mm axes with tick
 
 from __future__ import annotations
 
+import tomllib
+
 import numpy as np
 import pytest
-import tomllib
 
 from sqwarp.io.h5 import REQUIRED_SERIES, ResultWriter
 from sqwarp.render import RenderError, gate_at, select_frames, speed_range
