@@ -446,6 +446,21 @@ def normalized(Lf: float, Hf: float, Li: float, Hi: float) -> dict[str, float]:
     return {"normalized_runout": (Lf - Li) / Li, "normalized_height": Hf / Hi}
 
 
+def reaches_end_wall(front: float, domain_length: float, d_eq: float) -> bool:
+    """Whether a deposit front reached the far end wall of the box, so that its runout is the box's, not its own.
+
+    True when ``front >= domain_length - d_eq / 2``: a particle whose outer end is within half a diameter of the
+    end wall at ``x = domain_length`` is taken as resting against it. The runout of such a deposit is a lower
+    bound of the free runout (the wall stopped the front).
+
+    Args:
+        front: The deposit front ``max(x + e_x)`` from the left wall [m] (``runout_distance_network``).
+        domain_length: Box length along x, the end wall's position [m].
+        d_eq: Volume-equivalent particle diameter [m].
+    """
+    return bool(front >= domain_length - 0.5 * d_eq)
+
+
 def collapse_metrics(
     x: np.ndarray,
     q: np.ndarray,
@@ -459,6 +474,7 @@ def collapse_metrics(
     width: float,
     primary: str = "layers",
     packing_fraction_initial: float | None = None,
+    domain_length: float | None = None,
 ) -> dict[str, float]:
     """All deposit metrics of ``/metrics`` from one final state.
 
@@ -475,11 +491,13 @@ def collapse_metrics(
         initial_length: L_i [m]; initial_height: H_i [m]; width: W [m].
         primary: ``"layers"`` or ``"network"``.
         packing_fraction_initial: Passed through when given.
+        domain_length: Box length along x [m]; when given, ``runout_end_wall`` says whether the deposit reached
+            the end wall (:func:`reaches_end_wall`).
 
     Returns:
         dict with ``runout_distance``, ``runout_distance_network``, ``runout_distance_layers``,
         ``deposit_height``, ``initial_length``, ``initial_height``, ``normalized_runout``,
-        ``normalized_height`` (and ``packing_fraction_initial`` when given).
+        ``normalized_height`` (and ``packing_fraction_initial``, ``runout_end_wall`` when given).
     """
     if primary not in ("layers", "network"):
         raise ValueError(f"primary must be 'layers' or 'network', got {primary!r}")
@@ -501,6 +519,8 @@ def collapse_metrics(
     out.update(normalized(l_f, h_f, initial_length, initial_height))
     if packing_fraction_initial is not None:
         out["packing_fraction_initial"] = float(packing_fraction_initial)
+    if domain_length is not None:
+        out["runout_end_wall"] = reaches_end_wall(l_net, float(domain_length), d_eq)
     return out
 
 
@@ -720,6 +740,7 @@ __all__ = [
     "orientation_histogram",
     "packing_fraction",
     "potential_energy",
+    "reaches_end_wall",
     "rotation_matrices",
     "runout_layers",
     "runout_network",

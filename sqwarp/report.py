@@ -30,6 +30,7 @@ import argparse
 import json
 import math
 import sys
+import tomllib
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -37,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from sqwarp.metrics import reaches_end_wall
 from sqwarp.study import StudyError
 
 HEIGHTS = ("short", "tall")
@@ -140,6 +142,7 @@ class RunData:
     z_edges: np.ndarray | None
     orientation: list[tuple[float, np.ndarray]]  #: (time [s], counts (18,)) by time
     edges_deg: np.ndarray | None
+    config: str = ""  #: the run's configuration (TOML), the file attribute ``config``
 
 
 @dataclass
@@ -263,10 +266,11 @@ def read_run(path: str | Path) -> RunData:
                 if t is not None:
                     orient.append((float(t), np.asarray(g[k][...], np.float64)))
             edges = np.asarray(g["edges_deg"][...], np.float64) if "edges_deg" in g else None
+        config = f.attrs.get("config", "")
     orient.sort(key=lambda p: p[0])
     if xe is None or ze is None:
         fields = {}
-    return RunData(series, fields, xe, ze, orient, edges)
+    return RunData(series, fields, xe, ze, orient, edges, config if isinstance(config, str) else "")
 
 
 def _e0(row: dict, series: dict[str, np.ndarray]) -> float:
@@ -277,11 +281,27 @@ def _e0(row: dict, series: dict[str, np.ndarray]) -> float:
     return float(pe[0]) if pe is not None and len(pe) and pe[0] > 0 else math.nan
 
 
+def _end_wall(row: dict, config: str) -> bool | None:
+    """``runout_end_wall`` of a column row from its config's box length and d_eq (runs from before the metric)."""
+    try:
+        cfg = tomllib.loads(config)
+        length, d_eq = float(cfg["domain"]["size"][0]), float(cfg["shape"]["d_eq"])
+    except (tomllib.TOMLDecodeError, KeyError, IndexError, TypeError, ValueError):
+        return None
+    front = row.get("runout_distance_network")
+    return reaches_end_wall(float(front), length, d_eq) if _finite(front) else None
+
+
 def complete_metrics(study: Study) -> None:
-    """Fill metrics a done row lacks from its ``/series``: energy ratios, peak kinetic time, ``stop_time``."""
+    """Fill metrics a done row lacks from its ``result.h5``: energy ratios, peak kinetic time and ``stop_time``
+    from ``/series``, and for columns ``runout_end_wall`` from the config's box length."""
     for case in study.cases.values():
         for row in case.done:
             run = study.run_data(row)
+            if run is not None and case.kind == "column" and not isinstance(row.get("runout_end_wall"), bool):
+                reached = _end_wall(row, run.config)
+                if reached is not None:
+                    row["runout_end_wall"] = reached
             s = run.series if run is not None else {}
             if len(s.get("time", ())) == 0 or len(s.get("potential_energy", ())) == 0:
                 continue
@@ -625,8 +645,19 @@ def findings_markdown(findings: Sequence[Finding]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_findings(findings: Sequence[Finding], study_dir: str | Path) -> list[Path]:
-    """Write ``findings.md`` and ``findings.json`` into the study directory."""
+def end_wall_runs(study: Study) -> list[str]:
+    """The done column runs whose deposit reached the box's end wall (``runout_end_wall``), as "case seed k"."""
+    return [
+        f"{c.name} seed {r.get('seed')}"
+        for c in study.column_cases()
+        for r in c.done
+        if r.get("runout_end_wall") is True
+    ]
+
+
+def write_findings(findings: Sequence[Finding], study_dir: str | Path, end_wall: Sequence[str] = ()) -> list[Path]:
+    """Write ``findings.md`` and ``findings.json`` into the study directory; ``end_wall`` lists the runs whose
+    deposit reached the end wall (their runout is the box's length, a lower bound of the free runout)."""
     d = Path(study_dir)
     md = d / "findings.md"
     rule = (
@@ -635,8 +666,15 @@ def write_findings(findings: Sequence[Finding], study_dir: str | Path) -> list[P
         "marked (1 seed). A finding holds if every part holds, does not hold if any part does not hold; a verdict "
         "on some of its comparisons only (cases not run) says how many (partial: k compared, m missing).\n\n"
     )
+    walls = ""
+    if end_wall:
+        walls = (
+            "\nRuns whose deposit reached the end wall of the box (their L_f is the box's length, a lower bound of "
+            "the runout they would have had in a longer box; a comparison that needs their runout to be the "
+            "smaller one cannot be decided by them): " + ", ".join(end_wall) + ".\n"
+        )
     md.write_text(
-        "# Findings of Jin, Ye & Sun (2025) checked against this study\n\n" + rule + findings_markdown(findings)
+        "# Findings of Jin, Ye & Sun (2025) checked against this study\n\n" + rule + findings_markdown(findings) + walls
     )
     js = d / "findings.json"
     js.write_text(json.dumps(_clean([asdict(f) for f in findings]), indent=2, default=_json_safe, allow_nan=False))
@@ -1102,7 +1140,7 @@ def report(study_dir: str | Path, out: str | Path | None = None) -> ReportResult
     _all_figures(study, o)
     o.paths.append(write_summary_table(study, fig_dir / "summary_table.md"))
     findings = evaluate_findings(study)
-    o.paths += write_findings(findings, study.path)
+    o.paths += write_findings(findings, study.path, end_wall_runs(study))
     return ReportResult(study.path, fig_dir, o.paths, findings, o.skipped, study.warnings)
 
 

@@ -477,6 +477,7 @@ def _final_metrics(cfg: Config, model, state, pairs: np.ndarray, E_p0: float, pr
             initial_height=float(prep_report.get("column_top", col["height"])),
             width=cfg.sections["domain"]["size"][1],
             packing_fraction_initial=prep_report.get("packing_fraction"),
+            domain_length=cfg.sections["domain"]["size"][0],
         )
     )
     out["initial_potential_energy"] = E_p0

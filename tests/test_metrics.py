@@ -468,3 +468,22 @@ def test_velocity_field_binning() -> None:
     np.testing.assert_array_equal(ze, [0, 1, 2])
     assert speed[0, 0] == 3.0 and speed[1, 3] == 2.0
     assert np.isnan(speed).sum() == 6
+
+
+def test_reaches_end_wall_threshold() -> None:
+    """Reference: the definition, front >= L_box - d_eq / 2 (a particle end within half a diameter of the end
+    wall rests against it). On the stepped pile the flag follows the deposit front (runout_distance_network):
+    a box ending 0.4 d_eq beyond the front is reached, one ending 0.6 d_eq beyond is not, and without a box
+    length collapse_metrics leaves the key out. Exact comparisons of float64 sums: no tolerance needed beyond
+    keeping the test lengths 0.1 d_eq away from the threshold."""
+    assert metrics.reaches_end_wall(0.5 - 0.4 * D_EQ, 0.5, D_EQ)
+    assert not metrics.reaches_end_wall(0.5 - 0.6 * D_EQ, 0.5, D_EQ)
+    assert metrics.reaches_end_wall(0.5, 0.5, D_EQ)
+    x, pairs, _, _, _ = stepped_pile()
+    n = x.shape[0]
+    args = (x, np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), np.full((n, 3), R_EQ), np.full((n, 2), 2.0), pairs)
+    kw = {"d_eq": D_EQ, "initial_length": 0.06, "initial_height": 0.06, "width": NY * D_EQ}
+    front = metrics.collapse_metrics(*args, **kw)["runout_distance_network"]
+    assert "runout_end_wall" not in metrics.collapse_metrics(*args, **kw)
+    assert metrics.collapse_metrics(*args, **kw, domain_length=front + 0.4 * D_EQ)["runout_end_wall"] is True
+    assert metrics.collapse_metrics(*args, **kw, domain_length=front + 0.6 * D_EQ)["runout_end_wall"] is False

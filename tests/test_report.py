@@ -342,3 +342,37 @@ def test_cli_not_a_study(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     assert "sqwarp: error:" in capsys.readouterr().err
     with pytest.raises(R.StudyError):
         R.report(tmp_path / "missing")
+
+
+def test_end_wall_runs_listed(tmp_path: Path) -> None:
+    """Reference: metrics.reaches_end_wall's rule, front >= L_box - d_eq / 2, here with L_box = 0.5 m and
+    d_eq = 3.17 mm (threshold 0.4984 m). Three runs of one tall case: seed 1 from before the metric, front 0.499 m
+    (beyond the threshold: filled in as reached from its result.h5 config); seed 2, front 0.49 m (short of it by
+    more than 8 mm: not reached); seed 3 with the metric stored as True by its run. Seeds 1 and 3 must be listed,
+    in findings.md too; the short case, whose config has no box, gets no flag."""
+    import h5py
+
+    root = make_study(tmp_path, holds_model, [("short", 1.0, 2.0, None), ("tall", 1.0, 2.0, None)])
+    doc = json.loads((root / "study.json").read_text())
+    box = "[domain]\nsize = [0.5, 0.06, 0.2]\n[shape]\nd_eq = 0.00317\n"
+    for r in doc["rows"]:
+        if r["case"] == "tall_A1_B2":
+            r["runout_distance_network"] = {1: 0.499, 2: 0.49, 3: 0.3}[r["seed"]]
+            if r["seed"] == 3:
+                r["runout_end_wall"] = True
+            else:
+                with h5py.File(root / r["run_dir"] / "result.h5", "a") as f:
+                    f.attrs["config"] = box
+        else:
+            r["runout_distance_network"] = 0.499
+    (root / "study.json").write_text(json.dumps(doc))
+    study = R.read_study_dir(root)
+    R.complete_metrics(study)
+    seeds = {r["seed"]: r.get("runout_end_wall") for r in study.cases["tall_A1_B2"].done}
+    assert seeds == {1: True, 2: False, 3: True}
+    assert all("runout_end_wall" not in r for r in study.cases["short_A1_B2"].done)
+    listed = R.end_wall_runs(study)
+    assert listed == ["tall_A1_B2 seed 1", "tall_A1_B2 seed 3"]
+    R.write_findings(R.evaluate_findings(study), root, listed)
+    md = (root / "findings.md").read_text()
+    assert "reached the end wall" in md and "tall_A1_B2 seed 1, tall_A1_B2 seed 3" in md
