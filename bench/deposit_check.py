@@ -7,8 +7,8 @@
    the collapse (frame 0, t = 0), ``H_i,wall``, and the deposit height is given as ``H_f / H_i,wall`` and as the
    drop ``H_i,wall - H_f`` [mm]. A shape whose column top is rougher at the wall starts lower by this measure.
 2. **Bulk packing fraction** before and after: the volume of the particles whose centre lies in an interior box
-   over the box's volume (mean of the particle volumes over ``m / density``). The boxes keep 2.5 d_eq or more
-   clear of every wall, the gate, the free surface and the toe: initial x in [0.01, 0.05] m, final x in
+   over the box's volume (a particle's volume is ``m / density``). The boxes keep at least 1.5 d_eq clear of
+   every wall, the gate, the free surface and the toe: initial x in [0.01, 0.05] m, final x in
    [0.005, 0.035] m, y in [0.008, 0.052] m, z from 0.008 m to 0.01 m below the (initial, final) height.
    Counting by centre is unbiased for a box much larger than a particle: the particles cut by the box faces
    whose centre is outside balance those whose centre is inside.
