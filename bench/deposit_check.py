@@ -28,7 +28,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from sqwarp.metrics import axis_extents, deposit_height
+from sqwarp.metrics import axis_extents, deposit_height, packing_fraction
 
 #: Box margins [m]: clear of the side walls (y), the floor and the free surface (z)
 Y_BOX = (0.008, 0.052)
@@ -43,7 +43,7 @@ def box_packing(
     inside = ((x[:, 0] > xr[0]) & (x[:, 0] < xr[1]) & (x[:, 1] > yr[0]) & (x[:, 1] < yr[1]) & (x[:, 2] > zr[0])) & (
         x[:, 2] < zr[1]
     )
-    return float(vol[inside].sum() / ((xr[1] - xr[0]) * (yr[1] - yr[0]) * (zr[1] - zr[0])))
+    return packing_fraction(float(vol[inside].sum()), (xr[1] - xr[0]) * (yr[1] - yr[0]) * (zr[1] - zr[0]))
 
 
 def check_run(run_dir: Path) -> dict | None:

@@ -475,7 +475,7 @@ def collapse_metrics(
     primary: str = "layers",
     packing_fraction_initial: float | None = None,
     domain_length: float | None = None,
-) -> dict[str, float]:
+) -> dict[str, float | bool]:
     """All deposit metrics of ``/metrics`` from one final state.
 
     The deposit is :func:`deposit_mask` of ``pairs``; ``runout_distance_network`` is :func:`runout_network`,

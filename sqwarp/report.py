@@ -15,7 +15,8 @@ configuration fields and the run's scalar metrics; aggregate: one per case) and 
 Statistics over seeds are recomputed from the rows with status ``done`` (mean, sample standard deviation with
 ddof = 1, undefined for a single seed): the definition of ``study.json``'s aggregate. Metrics a row lacks but the
 run's ``/series`` gives (final potential, peak translational kinetic and dissipated energy ratios, the time of the
-kinetic peak, and ``stop_time``, the last sample's time) are filled in from ``result.h5``.
+kinetic peak, and ``stop_time``, the last sample's time) are filled in from ``result.h5``, and so is a column's
+``runout_end_wall`` (from the box length in the run's config) for runs written before that metric.
 
 Verdict rule for a claim ``a > b`` on two means with standard deviations ``sa``, ``sb`` over seeds: the spread is
 ``sqrt(sa^2 + sb^2)``; the claim *holds* if ``a - b > spread``, *does not hold* if ``b - a > spread``, and is
