@@ -66,16 +66,15 @@ def test_jin2025_expands_to_the_papers_24_cases():
     assert [c.name for c in m.cases] == ["man2021_cubes_tube"] and len(m.tasks()) == 3
 
 
-def test_man2021_dt_halves_only_the_time_step():
-    """configs/study/man2021_dt.toml against man2021.toml: the same case with dt halved (2e-5 -> 1e-5 s) and nothing
-    else changed, so its energy-balance error against man2021's seed 1 tells the time integration's share. Exact
-    comparison of TOML values."""
-    half = load_study(ROOT / "configs/study/man2021_dt.toml", "/nonexistent/study")
+def test_man2021_dt_changes_only_the_time_step():
+    """configs/study/man2021_dt.toml against man2021.toml: the same case and seeds with dt halved (2e-5 -> 1e-5 s)
+    and quartered (5e-6 s) and nothing else changed, so a difference in R_f or in the energy-balance error between
+    the same seeds is the time step's. Exact comparison of TOML values."""
+    steps = load_study(ROOT / "configs/study/man2021_dt.toml", "/nonexistent/study")
     base = load_study(ROOT / "configs/study/man2021.toml", "/nonexistent/study")
-    (t,) = half.tasks()
-    ref = base.tasks()[0]
-    assert t.seed == ref.seed == 1
-    assert t.config["time"]["dt"] == 1.0e-5 and ref.config["time"]["dt"] == 2.0e-5
+    ref = {t.seed: t for t in base.tasks()}
+    assert [c.name for c in steps.cases] == ["man2021_cubes_tube_dt1e-5", "man2021_cubes_tube_dt5e-6"]
+    assert {r.config["time"]["dt"] for r in ref.values()} == {2.0e-5}
 
     def without_dt_and_name(cfg: dict) -> dict:
         return {
@@ -84,7 +83,12 @@ def test_man2021_dt_halves_only_the_time_step():
             "run": {k: v for k, v in cfg["run"].items() if k != "name"},
         }
 
-    assert without_dt_and_name(t.config) == without_dt_and_name(ref.config)
+    dts = {}
+    for t in steps.tasks():
+        dts.setdefault(t.case, set()).add(t.config["time"]["dt"])
+        assert without_dt_and_name(t.config) == without_dt_and_name(ref[t.seed].config)
+    assert sorted(t.seed for t in steps.tasks()) == [1, 1, 2, 2, 3, 3] == sorted(2 * list(ref))
+    assert dts == {"man2021_cubes_tube_dt1e-5": {1.0e-5}, "man2021_cubes_tube_dt5e-6": {5.0e-6}}
 
 
 def test_conservative_studies_change_only_the_contact_model():
