@@ -68,8 +68,9 @@ def test_jin2025_expands_to_the_papers_24_cases():
 
 def test_man2021_dt_changes_only_the_time_step():
     """configs/study/man2021_dt.toml against man2021.toml: the same case and seeds with dt halved (2e-5 -> 1e-5 s)
-    and quartered (5e-6 s) and nothing else changed, so a difference in R_f or in the energy-balance error between
-    the same seeds is the time step's. Exact comparison of TOML values."""
+    and quartered (5e-6 s) and nothing else changed, so a change of the energy-balance error between the same seeds
+    is the time step's (R_f changes by realisation too: the column settles differently at another step). Exact
+    comparison of TOML values."""
     steps = load_study(ROOT / "configs/study/man2021_dt.toml", "/nonexistent/study")
     base = load_study(ROOT / "configs/study/man2021.toml", "/nonexistent/study")
     ref = {t.seed: t for t in base.tasks()}
