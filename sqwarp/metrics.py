@@ -228,6 +228,96 @@ def mean_normal_force(fn: np.ndarray) -> float:
     return float(f.sum() / f.size) if f.size else 0.0
 
 
+def _candidate_pairs(x: np.ndarray, cutoff: float) -> np.ndarray:
+    """Every pair ``i < j`` of centres closer than ``cutoff`` [m], by a cell list (cells of edge ``cutoff``).
+
+    Each particle looks into the 27 cells around its own; a pair is found once, from its smaller index.
+    Returns int64 of shape (K, 2), rows sorted by (i, j).
+    """
+    xx = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+    n = xx.shape[0]
+    if n < 2 or not cutoff > 0.0:
+        return np.zeros((0, 2), dtype=np.int64)
+    c = np.floor((xx - xx.min(axis=0)) / cutoff).astype(np.int64) + 1  # >= 1, so a neighbour index is >= 0
+    dims = c.max(axis=0) + 2
+
+    def key(cc: np.ndarray) -> np.ndarray:
+        return (cc[:, 0] * dims[1] + cc[:, 1]) * dims[2] + cc[:, 2]
+
+    order = np.argsort(key(c), kind="stable")
+    sorted_keys = key(c)[order]
+    found = []
+    for off in np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), axis=-1).reshape(-1, 3):
+        k = key(c + off)
+        start = np.searchsorted(sorted_keys, k, side="left")
+        count = np.searchsorted(sorted_keys, k, side="right") - start
+        i = np.repeat(np.arange(n), count)
+        first = np.repeat(np.cumsum(count) - count, count)
+        j = order[np.repeat(start, count) + np.arange(i.size) - first]
+        keep = i < j
+        found.append(np.stack([i[keep], j[keep]], axis=1))
+    p = np.concatenate(found)
+    d = xx[p[:, 1]] - xx[p[:, 0]]
+    p = p[np.einsum("ij,ij->i", d, d) <= cutoff * cutoff]
+    return p[np.lexsort((p[:, 1], p[:, 0]))]
+
+
+def proximity_pairs(
+    x: np.ndarray, q: np.ndarray, semi_axes: np.ndarray, exponents: np.ndarray, gap: float
+) -> np.ndarray:
+    """Particle pairs that may lie within ``gap`` of each other [m]: a separating-axis test widened by ``gap``.
+
+    Along a unit axis ``u``, particles ``i`` and ``j`` are at least ``s(u) = |u . (x_j - x_i)| - h_i(u) - h_j(u)``
+    apart, with ``h`` the support function (the particle's half-extent along ``u``, :func:`support_function`;
+    superquadrics are point symmetric, so ``h(-u) = h(u)``). For surface points ``p_i``, ``p_j`` with
+    ``|p_j - p_i| <= gap``, ``u . (x_j - x_i) = u . (p_i - x_i) + u . (p_j - p_i) + u . (x_j - p_j)``, and the
+    three terms are at most ``h_i(u)``, ``gap`` and ``h_j(u)``: every pair whose surfaces come within ``gap``
+    has ``s(u) <= gap`` on every axis. The pair is linked when that holds on seven axes: the line of centres
+    and the three body axes of each particle (a box's face normals). Touching pairs are linked at ``gap = 0``.
+    The test is exact for spheres (the line of centres) and for two boxes facing each other (a face normal);
+    for other placements it may also link a pair a little farther apart than ``gap``, as the seven axes are not
+    all the separating directions there are.
+
+    This is the deposit as a photograph shows it, a pile with gaps up to ``gap`` still counted as one,
+    where :func:`deposit_mask` of the contact pairs keeps only what touches.
+
+    Args:
+        x: Centres, shape (N, 3) [m].
+        q: Quaternions (x, y, z, w), body-to-world, shape (N, 4).
+        semi_axes: (a, b, c) [m], shape (N, 3).
+        exponents: (m, n), shape (N, 2), each >= 2.
+        gap: Largest surface gap that still links two particles [m], >= 0.
+
+    Returns:
+        ``numpy.ndarray`` int64 of shape (K, 2), ``i < j``, rows sorted.
+
+    Raises:
+        ValueError: ``gap`` is negative or not finite.
+    """
+    if not (np.isfinite(gap) and gap >= 0.0):
+        raise ValueError(f"gap must be a finite length >= 0 [m], got {gap!r}")
+    xx = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+    abc = np.asarray(semi_axes, dtype=np.float64).reshape(-1, 3)
+    mn = np.asarray(exponents, dtype=np.float64).reshape(-1, 2)
+    if xx.shape[0] < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    # |(a, b, c)| bounds every superquadric's circumradius (its bounding box's corner)
+    reach = float(np.linalg.norm(abc, axis=1).max())
+    p = _candidate_pairs(xx, 2.0 * reach + gap)
+    i, j = p[:, 0], p[:, 1]
+    d = xx[j] - xx[i]
+    dist = np.linalg.norm(d, axis=1)
+    R = rotation_matrices(np.asarray(q, dtype=np.float64).reshape(-1, 4))
+    Ri, Rj = R[i], R[j]
+    axes = [d / np.maximum(dist, 1e-300)[:, None]] + [Ri[:, :, k] for k in range(3)] + [Rj[:, :, k] for k in range(3)]
+    linked = np.ones(p.shape[0], dtype=bool)
+    for u in axes:
+        hi = support_function(np.einsum("kji,kj->ki", Ri, u), abc[i], mn[i])
+        hj = support_function(np.einsum("kji,kj->ki", Rj, u), abc[j], mn[j])
+        linked &= np.abs(np.einsum("ki,ki->k", d, u)) - hi - hj <= gap
+    return p[linked]
+
+
 # ------------------------------------------------------------------------------------------------------------
 # runout and height
 
@@ -264,6 +354,50 @@ def runout_network(x: np.ndarray, ext: np.ndarray, deposit: np.ndarray | None, *
     if xx.shape[0] == 0:
         raise ValueError("the deposit is empty (no particle-particle contacts)")
     return float(np.max(xx[:, 0] + ee[:, 0]) - wall_x)
+
+
+def runout_radius(
+    x: np.ndarray,
+    q: np.ndarray,
+    semi_axes: np.ndarray,
+    exponents: np.ndarray,
+    deposit: np.ndarray | None,
+    centre: tuple[float, float],
+) -> float:
+    """Final runout radius ``R_f`` of an axisymmetric collapse (a lifted tube) [m]: the deposit's farthest reach
+    from the vertical axis through ``centre``.
+
+    Each particle reaches ``r + h(u)`` along the horizontal radial direction ``u`` through its centre (``r`` the
+    centre's distance from the axis, ``h`` the support function, :func:`support_function`); ``R_f`` is the
+    largest reach over the deposit.
+
+    Args:
+        x: Centres, shape (N, 3) [m].
+        q: Quaternions (x, y, z, w), body-to-world, shape (N, 4).
+        semi_axes: (a, b, c) [m], shape (N, 3).
+        exponents: (m, n), shape (N, 2), each >= 2.
+        deposit: Bool mask (N,) of the deposit (:func:`deposit_mask`); ``None`` uses every particle.
+        centre: (x, y) of the axis [m].
+
+    Returns:
+        R_f [m]; NaN when the deposit is empty.
+    """
+    xx = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+    dep = np.ones(xx.shape[0], dtype=bool) if deposit is None else np.asarray(deposit, dtype=bool).reshape(-1)
+    if not dep.any():
+        return float("nan")
+    rel = xx[dep, :2] - np.asarray(centre, dtype=np.float64)
+    r = np.linalg.norm(rel, axis=1)
+    u = np.zeros((rel.shape[0], 3))
+    u[:, :2] = rel / np.maximum(r, 1e-300)[:, None]
+    R = rotation_matrices(np.asarray(q, dtype=np.float64).reshape(-1, 4)[dep])
+    ub = np.einsum("nji,nj->ni", R, u)
+    h = support_function(
+        ub,
+        np.asarray(semi_axes, dtype=np.float64).reshape(-1, 3)[dep],
+        np.asarray(exponents, dtype=np.float64).reshape(-1, 2)[dep],
+    )
+    return float((r + h).max())
 
 
 def layer_profile(
@@ -740,10 +874,12 @@ __all__ = [
     "orientation_histogram",
     "packing_fraction",
     "potential_energy",
+    "proximity_pairs",
     "reaches_end_wall",
     "rotation_matrices",
     "runout_layers",
     "runout_network",
+    "runout_radius",
     "support_function",
     "velocity_field",
 ]

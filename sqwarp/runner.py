@@ -438,7 +438,6 @@ def _current_walls(solver) -> list:
 
 def _final_metrics(cfg: Config, model, state, pairs: np.ndarray, E_p0: float, prep_report: dict) -> dict:
     from sqwarp import metrics as M
-    from sqwarp.quat import rotation_matrices
 
     x = state.x.numpy().astype(np.float64)
     n = model.particle_count
@@ -446,21 +445,17 @@ def _final_metrics(cfg: Config, model, state, pairs: np.ndarray, E_p0: float, pr
     if cfg.particles:
         return out
     if cfg.sections["run"]["kind"] == "tube":
-        # runout radius: the farthest reach of the deposit from the tube axis (support point along the radial
-        # direction of each deposit particle)
+        # runout radius: the farthest reach of the deposit from the tube axis
         Lx, Ly, _ = cfg.sections["domain"]["size"]
-        q = state.q.numpy().astype(np.float64)
-        semi = model.semi_axes.numpy().astype(np.float64)
-        expo = model.exponents.numpy().astype(np.float64)
-        dep = M.deposit_mask(n, pairs)
-        rel = x[:, :2] - np.array([0.5 * Lx, 0.5 * Ly])
-        r = np.linalg.norm(rel, axis=1)
-        u = np.zeros_like(x)
-        u[:, :2] = rel / np.maximum(r, 1e-300)[:, None]
-        ub = np.einsum("nji,nj->ni", rotation_matrices(q), u)
-        reach = r + M.support_function(ub, semi, expo)
+        Rf = M.runout_radius(
+            x,
+            state.q.numpy().astype(np.float64),
+            model.semi_axes.numpy().astype(np.float64),
+            model.exponents.numpy().astype(np.float64),
+            M.deposit_mask(n, pairs),
+            (0.5 * Lx, 0.5 * Ly),
+        )
         R0 = 0.5 * cfg.sections["tube"]["diameter"]
-        Rf = float(reach[dep].max()) if dep.any() else float("nan")
         out.update({"runout_radius": Rf, "initial_radius": R0, "normalized_runout": (Rf - R0) / R0})
         out["initial_potential_energy"] = E_p0
         return out

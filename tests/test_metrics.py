@@ -487,3 +487,181 @@ def test_reaches_end_wall_threshold() -> None:
     assert "runout_end_wall" not in metrics.collapse_metrics(*args, **kw)
     assert metrics.collapse_metrics(*args, **kw, domain_length=front + 0.4 * D_EQ)["runout_end_wall"] is True
     assert metrics.collapse_metrics(*args, **kw, domain_length=front + 0.6 * D_EQ)["runout_end_wall"] is False
+
+
+# ------------------------------------------------------------------------------------------------------------
+# proximity graph (the deposit with gaps)
+
+
+def random_quats(rng: np.random.Generator, n: int) -> np.ndarray:
+    q = rng.normal(size=(n, 4))
+    return q / np.linalg.norm(q, axis=1)[:, None]
+
+
+def brute_pairs(x: np.ndarray, linked) -> set[tuple[int, int]]:
+    """All pairs i < j for which ``linked(i, j)`` holds, by a double loop."""
+    n = x.shape[0]
+    return {(i, j) for i in range(n) for j in range(i + 1, n) if linked(i, j)}
+
+
+def test_candidate_pairs_vs_double_loop() -> None:
+    """Reference: a double loop over all pairs of 400 random centres (float64 distances compared with the same
+    cutoff, so the sets are identical unless a distance equals the cutoff to the last bit, which random draws
+    do not produce). Also checks each pair is found once, from its smaller index."""
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-0.05, 0.05, size=(400, 3)) * np.array([1.0, 0.5, 0.2])
+    cut = 0.011
+    got = metrics._candidate_pairs(x, cut)
+    assert got.shape[0] == len({tuple(r) for r in got})
+    assert (got[:, 0] < got[:, 1]).all()
+    ref = brute_pairs(x, lambda i, j: float(np.sum((x[j] - x[i]) ** 2)) <= cut * cut)
+    assert {tuple(map(int, r)) for r in got} == ref
+    assert len(ref) > 100  # the scene is dense enough to test something
+
+
+def test_proximity_pairs_spheres_and_ellipsoids_exact() -> None:
+    """Reference: the closed forms of the test for spheres, ``|x_j - x_i| <= r_i + r_j + gap`` (there it is the
+    exact surface-gap test), and for ellipsoids (B = 2) on the same seven axes (line of centres, both particles'
+    body axes) with the ellipsoid's support function ``h(u) = sqrt(u^T R diag(a^2, b^2, c^2) R^T u)``, a
+    formula independent of the dual-norm code path. Same float64 comparisons on both sides up to rounding
+    (~1e-16 relative); pairs within 1e-12 m of the threshold are left out of the comparison."""
+    rng = np.random.default_rng(5)
+    n, gap = 250, 0.4e-3
+    x = rng.uniform(0.0, 0.04, size=(n, 3))
+    r = rng.uniform(0.8, 1.6, size=n) * R_EQ
+    semi = np.repeat(r[:, None], 3, axis=1)
+    expo = np.full((n, 2), 2.0)
+    ident = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+
+    def margin_sphere(i: int, j: int) -> float:
+        return float(np.linalg.norm(x[j] - x[i]) - (r[i] + r[j] + gap))
+
+    got = {tuple(map(int, p)) for p in metrics.proximity_pairs(x, ident, semi, expo, gap)}
+    ref = brute_pairs(x, lambda i, j: margin_sphere(i, j) <= 0.0)
+    close = brute_pairs(x, lambda i, j: abs(margin_sphere(i, j)) < 1e-12)
+    assert got - close == ref - close and len(ref) > 20
+
+    abc = np.stack([r, r * rng.uniform(0.4, 1.0, n), r * rng.uniform(1.0, 3.0, n)], axis=1)
+    q = random_quats(rng, n)
+    M, axes = [], []
+    for k in range(n):
+        R = np.stack([rotate(q[k], e) for e in np.eye(3)], axis=1)  # columns: body axes in world coordinates
+        M.append(R @ np.diag(abc[k] ** 2) @ R.T)
+        axes.append(list(R.T))
+
+    def margin_ell(i: int, j: int) -> float:
+        d = x[j] - x[i]
+        us = [d / np.linalg.norm(d)] + axes[i] + axes[j]
+        return max(float(abs(d @ u) - math.sqrt(u @ M[i] @ u) - math.sqrt(u @ M[j] @ u) - gap) for u in us)
+
+    got = {tuple(map(int, p)) for p in metrics.proximity_pairs(x, q, abc, expo, gap)}
+    ref = brute_pairs(x, lambda i, j: margin_ell(i, j) <= 0.0)
+    close = brute_pairs(x, lambda i, j: abs(margin_ell(i, j)) < 1e-12)
+    assert got - close == ref - close and len(ref) > 20
+
+
+def test_proximity_pairs_facing_boxes() -> None:
+    """Reference: two axis-aligned blocky particles (B = 8, half-edge a) side by side along x, shifted by a
+    along y so that their faces x = +-a face each other over half their width, with a face gap g' = 0.2 a.
+    Along the face normal x the support is exactly a (``h(e_x) = a`` for any exponent), so the pair is at least
+    g' apart: not linked at gap 0 or 0.15 a (the line of centres alone would link it at gap 0: its separation
+    there is negative). The true distance is at most the sampled surface distance (about 0.2 a, the faces are
+    flat near their centres), so at gap 0.5 a it is linked. Margins of 0.05 a against float64 rounding."""
+    a = 5e-3
+    x = np.array([[0.0, 0.0, 0.0], [2 * a + 0.2 * a, a, 0.0]])
+    args = (x, np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)), np.full((2, 3), a), np.full((2, 2), 8.0))
+    assert metrics.proximity_pairs(*args, 0.0).shape == (0, 2)
+    assert metrics.proximity_pairs(*args, 0.15 * a).shape == (0, 2)
+    u = x[1] / np.linalg.norm(x[1])
+    h = metrics.support_function(u[None, :], np.full((1, 3), a), np.full((1, 2), 8.0))[0]
+    assert np.linalg.norm(x[1]) - 2 * h < 0.0
+    s0 = sampled_surface(np.full(3, a), 8.0, np.array([0.0, 0.0, 0.0, 1.0]), x[0])
+    s1 = sampled_surface(np.full(3, a), 8.0, np.array([0.0, 0.0, 0.0, 1.0]), x[1])
+    diff = s0[:, None, :] - s1[None, :, :]
+    assert float(np.sqrt(np.einsum("abk,abk->ab", diff, diff).min())) < 0.5 * a
+    assert metrics.proximity_pairs(*args, 0.5 * a).tolist() == [[0, 1]]
+
+
+def sampled_surface(abc: np.ndarray, B: float, q: np.ndarray, x: np.ndarray, k: int = 24) -> np.ndarray:
+    """Points on a superquadric surface (m = n = B) from its parametric form, in world coordinates, shape
+    (k * 2k, 3): ``(a C(eta) C(w), b C(eta) S(w), c S(eta))`` with ``C(t) = sgn(cos t) |cos t|^(2/B)``."""
+    eta, w = np.meshgrid(np.linspace(-0.5 * np.pi, 0.5 * np.pi, k), np.linspace(-np.pi, np.pi, 2 * k))
+
+    def f(t, fn):
+        v = fn(t)
+        return np.sign(v) * np.abs(v) ** (2.0 / B)
+
+    body = np.stack(
+        [abc[0] * f(eta, np.cos) * f(w, np.cos), abc[1] * f(eta, np.cos) * f(w, np.sin), abc[2] * f(eta, np.sin)], -1
+    )
+    R = np.stack([rotate(q, e) for e in np.eye(3)], axis=1)
+    return x + body.reshape(-1, 3) @ R.T
+
+
+def test_proximity_pairs_link_every_pair_within_the_gap() -> None:
+    """Reference: brute-force surface distances of random blocky superquadrics (A in [1/3, 3], B in [2, 8]),
+    the minimum over 1,152 x 1,152 sampled surface points of each nearby pair. A sampled distance is at least the
+    true one, so a pair whose sampled distance is within ``gap`` truly is, and the test must link it (it is a
+    necessary condition, proved in the docstring): asserted with no tolerance. Pairs farther apart than the
+    circumradii plus the gap must not be linked."""
+    rng = np.random.default_rng(11)
+    n, gap = 60, 0.3 * R_EQ
+    x = rng.uniform(0.0, 0.012, size=(n, 3))
+    A = np.exp(rng.uniform(np.log(1 / 3), np.log(3), n))
+    B = rng.uniform(2.0, 8.0, n)
+    abc = np.stack([R_EQ * np.ones(n), R_EQ * np.ones(n), R_EQ * A], axis=1) / np.cbrt(A)[:, None]
+    q = random_quats(rng, n)
+    got = {tuple(map(int, p)) for p in metrics.proximity_pairs(x, q, abc, np.stack([B, B], 1), gap)}
+    surf = [sampled_surface(abc[k], B[k], q[k], x[k]) for k in range(n)]
+    circ = np.linalg.norm(abc, axis=1)
+    within = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            d = float(np.linalg.norm(x[j] - x[i]))
+            if d > circ[i] + circ[j] + gap:
+                assert (i, j) not in got
+                continue
+            diff = surf[i][:, None, :] - surf[j][None, :, :]
+            if float(np.sqrt(np.einsum("abk,abk->ab", diff, diff).min())) <= gap:
+                within += 1
+                assert (i, j) in got
+    assert within > 20
+
+
+def test_proximity_deposit_bridges_gaps_up_to_the_gap() -> None:
+    """Reference: a row of 10 spheres whose surfaces are 0.2 d_eq apart (spacing 1.2 d_eq) plus one sphere
+    whose surface is 2 d_eq from the row's last. With a gap of 0.25 d_eq the row is one deposit and the far
+    sphere is not; with 0.15 d_eq no pair is linked (no deposit at all); with 2.05 d_eq all eleven are.
+    Margins of 0.05 d_eq or more against float64 rounding: exact set identities."""
+    x = np.zeros((11, 3))
+    x[:10, 0] = np.arange(10) * 1.2 * D_EQ
+    x[10, 0] = x[9, 0] + 3.0 * D_EQ
+    args = (x, np.tile([0.0, 0.0, 0.0, 1.0], (11, 1)), np.full((11, 3), R_EQ), np.full((11, 2), 2.0))
+    dep = metrics.deposit_mask(11, metrics.proximity_pairs(*args, 0.25 * D_EQ))
+    assert dep[:10].all() and not dep[10]
+    assert metrics.proximity_pairs(*args, 0.15 * D_EQ).shape == (0, 2)
+    assert metrics.deposit_mask(11, metrics.proximity_pairs(*args, 2.05 * D_EQ)).all()
+    with pytest.raises(ValueError, match="gap"):
+        metrics.proximity_pairs(*args, -1e-3)
+
+
+def test_runout_radius_closed_forms() -> None:
+    """Reference: reaches by hand. Spheres at distances 0.05, 0.08, 0.11 m from an axis at (0.3, 0.2) reach
+    r + R_EQ; an ellipsoid (a, b, c) = (3, 1, 1) R_EQ with its long axis turned 90 degrees about z, sitting on the
+    y line through the axis, reaches r + 3 R_EQ (its long axis is radial), and a detached sphere farther out
+    is ignored through the deposit mask. float64 arithmetic of a few operations: 1e-12 m."""
+    c = (0.3, 0.2)
+    x = np.array([[0.35, 0.2, 0.0], [0.3, 0.12, 0.0], [0.3 - 0.11 / math.sqrt(2), 0.2 + 0.11 / math.sqrt(2), 0.0]])
+    n = 3
+    args = (np.full((n, 3), R_EQ), np.full((n, 2), 2.0))
+    ident = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    assert metrics.runout_radius(x, ident, *args, None, c) == pytest.approx(0.11 + R_EQ, abs=1e-12)
+    assert metrics.runout_radius(x, ident, *args, np.array([True, True, False]), c) == pytest.approx(
+        0.08 + R_EQ, abs=1e-12
+    )
+    assert math.isnan(metrics.runout_radius(x, ident, *args, np.zeros(n, dtype=bool), c))
+    xe = np.array([[0.3, 0.2 + 0.09, 0.0], [0.3, 0.2 + 0.5, 0.0]])
+    qe = np.stack([quat_axis_angle((0, 0, 1), 0.5 * math.pi), [0.0, 0.0, 0.0, 1.0]])
+    semi = np.array([[3 * R_EQ, R_EQ, R_EQ], [R_EQ, R_EQ, R_EQ]])
+    got = metrics.runout_radius(xe, qe, semi, np.full((2, 2), 2.0), np.array([True, False]), c)
+    assert got == pytest.approx(0.09 + 3 * R_EQ, abs=1e-12)
