@@ -8,8 +8,9 @@ resting side by side without touching split it. A photograph of the deposit show
 break. Here the deposit is the largest component of :func:`sqwarp.metrics.proximity_pairs` at gaps ``g`` (in
 units of d_eq), and the runout is measured on it the same way (:func:`sqwarp.metrics.runout_radius` about the
 tube axis, the domain's centre; :func:`sqwarp.metrics.runout_network` from the left wall for columns).
-``g = 0`` links every touching pair and, for non-spherical shapes, some pairs a little apart (the test is
-necessary, not sufficient; see ``proximity_pairs``), so its runout is at least the reported one.
+``g = 0`` links every touching pair and, for non-spherical shapes, possibly a few pairs a little apart (the
+test is necessary, not sufficient; see ``proximity_pairs``), so its runout is at least the reported one, up to
+the float32 rounding of the frames' positions.
 
     python bench/runout_gap.py STUDY_DIR [STUDY_DIR ...] [--gaps 0 0.05 0.1 0.25 0.5] [--out PREFIX]
 
@@ -113,9 +114,11 @@ def main(argv: list[str] | None = None) -> int:
             "# Runout against the deposit's definition (`bench/runout_gap.py`)\n\n"
             "Reported: the farthest reach of the contact network's largest component at rest (R_f about the tube "
             "axis, L_f from the left wall). g: the same reach of the largest component of the proximity graph "
-            "(`sqwarp.metrics.proximity_pairs`: particles whose extents along their line of centres come within g "
-            "of each other), on each run's last frame. Mean ± standard deviation over seeds; in brackets the "
-            "deposit's particle count (range over seeds).\n\n" + table + "\n"
+            "(`sqwarp.metrics.proximity_pairs`: particles no more than g apart along each of seven separating axes, "
+            "the line of centres and both particles' body axes), on each run's last frame, g in units of the "
+            "case's d_eq. Mean ± standard deviation over seeds; in brackets the deposit's particle count (range "
+            "over seeds). Frames store float32 positions, so a pair touching by less than about 1e-8 m can drop "
+            "out at g = 0.\n\n" + table + "\n"
         )
         a.out.with_suffix(".md").write_text(doc)
         print(f"wrote {a.out.with_suffix('.json')} and {a.out.with_suffix('.md')}")
