@@ -72,8 +72,11 @@ def run_gaps(run_dir: Path, gaps: tuple[float, ...]) -> dict | None:
     return out
 
 
-def _fmt(v: np.ndarray) -> str:
-    return f"{v.mean():.4f} ± {v.std(ddof=1) if v.size > 1 else 0.0:.4f}"
+def _stat(values: list[float], counts: list[int]) -> tuple[dict, str]:
+    """Mean and standard deviation over seeds (0 for one seed), and the table cell with the count range."""
+    v = np.asarray(values, dtype=np.float64)
+    st = {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if v.size > 1 else 0.0}
+    return st, f"{st['mean']:.4f} ± {st['std']:.4f} ({min(counts)}-{max(counts)})"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -93,18 +96,17 @@ def main(argv: list[str] | None = None) -> int:
     lines = [head + " |", "|---|---|---|" + "---|" * len(gaps)]
     cases = {}
     for case, seeds in runs.items():
-        rep = np.array([s["reported"] for s in seeds.values()])
-        dep_rep = [s["deposit_reported"] for s in seeds.values()]
-        cells = [f"{_fmt(rep)} ({min(dep_rep)}-{max(dep_rep)})"]
-        agg = {"reported": {"mean": float(rep.mean()), "std": float(rep.std(ddof=1)) if rep.size > 1 else 0.0}}
+        agg, cell = {}, {}
+        agg["reported"], cell["reported"] = _stat(
+            [s["reported"] for s in seeds.values()], [s["deposit_reported"] for s in seeds.values()]
+        )
         for g in gaps:
             key = f"{g:g}"
-            v = np.array([s["gaps"][key]["runout"] for s in seeds.values()])
-            dep = [s["gaps"][key]["deposit"] for s in seeds.values()]
-            cells.append(f"{_fmt(v)} ({min(dep)}-{max(dep)})")
-            agg[key] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if v.size > 1 else 0.0}
+            agg[key], cell[key] = _stat(
+                [s["gaps"][key]["runout"] for s in seeds.values()], [s["gaps"][key]["deposit"] for s in seeds.values()]
+            )
         cases[case] = {"seeds": seeds, "mean": agg}
-        lines.append(f"| {case} | {len(seeds)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {case} | {len(seeds)} | " + " | ".join(cell.values()) + " |")
     table = "\n".join(lines)
     print(table)
     if a.out is not None:
