@@ -282,12 +282,27 @@ def _e0(row: dict, series: dict[str, np.ndarray]) -> float:
     return float(pe[0]) if pe is not None and len(pe) and pe[0] > 0 else math.nan
 
 
-def _end_wall(row: dict, config: str) -> bool | None:
+def _run_config(study: Study, row: dict, run: RunData | None) -> dict | None:
+    """The row's run configuration: ``result.h5``'s ``config`` attribute (TOML) or, where only ``summary.json`` is
+    kept (a study slimmed for ``results/``), its ``config`` table; None when neither can be read."""
+    if run is not None and run.config:
+        try:
+            return tomllib.loads(run.config)
+        except tomllib.TOMLDecodeError:
+            return None
+    p = study.path / str(row.get("run_dir", "")) / "summary.json"
+    try:
+        cfg = json.loads(p.read_text()).get("config")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return cfg if isinstance(cfg, dict) else None
+
+
+def _end_wall(row: dict, cfg: dict | None) -> bool | None:
     """``runout_end_wall`` of a column row from its config's box length and d_eq (runs from before the metric)."""
     try:
-        cfg = tomllib.loads(config)
         length, d_eq = float(cfg["domain"]["size"][0]), float(cfg["shape"]["d_eq"])
-    except (tomllib.TOMLDecodeError, KeyError, IndexError, TypeError, ValueError):
+    except (KeyError, IndexError, TypeError, ValueError):
         return None
     front = row.get("runout_distance_network")
     return reaches_end_wall(float(front), length, d_eq) if _finite(front) else None
@@ -295,12 +310,13 @@ def _end_wall(row: dict, config: str) -> bool | None:
 
 def complete_metrics(study: Study) -> None:
     """Fill metrics a done row lacks from its ``result.h5``: energy ratios, peak kinetic time and ``stop_time``
-    from ``/series``, and for columns ``runout_end_wall`` from the config's box length."""
+    from ``/series``, and for columns ``runout_end_wall`` from the config's box length (the config of ``result.h5``,
+    else of ``summary.json``)."""
     for case in study.cases.values():
         for row in case.done:
             run = study.run_data(row)
-            if run is not None and case.kind == "column" and not isinstance(row.get("runout_end_wall"), bool):
-                reached = _end_wall(row, run.config)
+            if case.kind == "column" and not isinstance(row.get("runout_end_wall"), bool):
+                reached = _end_wall(row, _run_config(study, row, run))
                 if reached is not None:
                     row["runout_end_wall"] = reached
             s = run.series if run is not None else {}

@@ -376,3 +376,27 @@ def test_end_wall_runs_listed(tmp_path: Path) -> None:
     R.write_findings(R.evaluate_findings(study), root, listed)
     md = (root / "findings.md").read_text()
     assert "reached the end wall" in md and "tall_A1_B2 seed 1, tall_A1_B2 seed 3" in md
+
+
+def test_end_wall_from_summary_config(tmp_path: Path) -> None:
+    """Reference: metrics.reaches_end_wall's rule (threshold 0.4984 m for L_box = 0.5 m, d_eq = 3.17 mm), with the
+    box read from ``summary.json``'s ``config`` table where the run directory keeps no ``result.h5`` (a study slimmed
+    for results/). Seed 1's front 0.499 m is beyond the threshold (reached), seed 2's 0.49 m is short of it by more
+    than 8 mm (not reached); seed 3's summary.json has no config (no flag, as the rule cannot be applied)."""
+    root = make_study(tmp_path, holds_model, [("tall", 1.0, 2.0, None)], h5=False)
+    doc = json.loads((root / "study.json").read_text())
+    for r in doc["rows"]:
+        if r.get("status") != "done":
+            continue
+        r["runout_distance_network"] = {1: 0.499, 2: 0.49, 3: 0.499}[r["seed"]]
+        summ = root / r["run_dir"] / "summary.json"
+        s = json.loads(summ.read_text())
+        if r["seed"] != 3:
+            s["config"] = {"domain": {"size": [0.5, 0.06, 0.2]}, "shape": {"d_eq": 0.00317}}
+        summ.write_text(json.dumps(s))
+    (root / "study.json").write_text(json.dumps(doc))
+    study = R.read_study_dir(root)
+    R.complete_metrics(study)
+    seeds = {r["seed"]: r.get("runout_end_wall") for r in study.cases["tall_A1_B2"].done}
+    assert seeds == {1: True, 2: False, 3: None}
+    assert R.end_wall_runs(study) == ["tall_A1_B2 seed 1"]
