@@ -13,9 +13,12 @@ test is necessary, not sufficient; see ``proximity_pairs``), so its runout is at
 the float32 rounding of the frames' positions.
 
     python bench/runout_gap.py STUDY_DIR [STUDY_DIR ...] [--gaps 0 0.05 0.1 0.25 0.5] [--out PREFIX]
+        [--keep EARLIER.json]
 
 Prints a table per case (mean ± std over seeds); PREFIX.json and PREFIX.md with --out. Only runs with
-``result.h5`` frames count (not the slim copies under ``results/``). Needs h5py.
+``result.h5`` frames count (not the slim copies under ``results/``); ``--keep`` takes the per-seed records of an
+earlier PREFIX.json (same gaps) for the runs whose frames are not at hand, so a new seed joins the earlier ones.
+Needs h5py.
 """
 
 from __future__ import annotations
@@ -81,17 +84,24 @@ def _stat(values: list[float], counts: list[int]) -> tuple[dict, str]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("studies", type=Path, nargs="+")
+    ap.add_argument("studies", type=Path, nargs="*")
     ap.add_argument("--gaps", type=float, nargs="+", default=list(GAPS), help="gaps in units of d_eq")
     ap.add_argument("--out", type=Path, default=None, help="write PREFIX.json and PREFIX.md")
+    ap.add_argument("--keep", type=Path, default=None, help="an earlier PREFIX.json: its runs not measured now")
     a = ap.parse_args(argv)
     gaps = tuple(a.gaps)
     runs: dict[str, dict[str, dict]] = {}
+    if a.keep is not None:
+        prev = json.loads(a.keep.read_text())
+        if tuple(prev["gaps_d_eq"]) != gaps:
+            ap.error(f"--keep {a.keep} has gaps {prev['gaps_d_eq']}, not {list(gaps)}")
+        runs = {case: dict(c["seeds"]) for case, c in prev["cases"].items()}
     for study in a.studies:
         for rd in sorted(study.glob("runs/*/seed*")):
             r = run_gaps(rd, gaps)
             if r is not None:
                 runs.setdefault(rd.parent.name, {})[rd.name] = r
+    runs = {case: dict(sorted(seeds.items())) for case, seeds in runs.items()}
     head = "| case | seeds | reported [m] (deposit) | " + " | ".join(f"g = {g:g} d_eq [m] (deposit)" for g in gaps)
     lines = [head + " |", "|---|---|---|" + "---|" * len(gaps)]
     cases = {}
