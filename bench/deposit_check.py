@@ -13,9 +13,11 @@
    Counting by centre is unbiased for a box much larger than a particle: the particles cut by the box faces
    whose centre is outside balance those whose centre is inside.
 
-    python bench/deposit_check.py STUDY_DIR [--out PREFIX]   # prints a table; PREFIX.json and PREFIX.md
+    python bench/deposit_check.py STUDY_DIR [--out PREFIX] [--keep EARLIER.json]   # a table; PREFIX.json, .md
 
-Only runs with ``result.h5`` frames count (not the slim copies under ``results/``). Needs h5py.
+Only runs with ``result.h5`` frames count (not the slim copies under ``results/``); ``--keep`` takes the per-seed
+records of an earlier PREFIX.json for the runs whose frames are not at hand, so a new seed joins the earlier ones.
+Needs h5py.
 """
 
 from __future__ import annotations
@@ -87,12 +89,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("study", type=Path)
     ap.add_argument("--out", type=Path, default=None, help="write PREFIX.json and PREFIX.md")
+    ap.add_argument("--keep", type=Path, default=None, help="an earlier PREFIX.json: its runs not measured now")
     a = ap.parse_args(argv)
     runs: dict[str, dict[str, dict]] = {}
+    if a.keep is not None:
+        runs = {case: dict(c["seeds"]) for case, c in json.loads(a.keep.read_text()).items()}
     for rd in sorted(a.study.glob("runs/*/seed*")):
         r = check_run(rd)
         if r is not None:
             runs.setdefault(rd.parent.name, {})[rd.name] = r
+    runs = {case: dict(sorted(seeds.items())) for case, seeds in sorted(runs.items())}
     keys = ("normalized_height", "initial_height_wall_mm", "normalized_height_wall", "height_drop_mm")
     keys += ("packing_interior_initial", "packing_interior_final")
     lines = [
