@@ -194,7 +194,11 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
     },
     "deposition": {
         "ke_ratio": (POS, 1.0e-4, "equilibrium: kinetic / potential energy (above the floor) below this"),
-        "max_time": (POS, 0.5, "time cap of each settling stage [s]"),
+        "max_time": (
+            POS,
+            0.5,
+            "time cap of each settling stage [s]; at least the lattice top's fall time plus min_time",
+        ),
         "min_time": (NONNEG, 0.02, "minimum duration of each settling stage [s]"),
     },
     "rest": {

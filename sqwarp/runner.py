@@ -1122,7 +1122,10 @@ def run(
         ConfigMismatchError: resume with a config that differs from the run's own (nothing is written).
         SimulationError: the state became non-finite (the last checkpoint is kept).
     """
+    from sqwarp.scene.column import check_deposition
+
     cfg = config if isinstance(config, Config) else load_config(config)  # bad input stops here
+    check_deposition(cfg)
     outp_req = Path(out) if out is not None else Path("runs") / cfg.sections["run"]["name"]
     finished = _check_resume(cfg, outp_req, resume=resume, overwrite=overwrite)
     if finished is not None:

@@ -295,9 +295,11 @@ def load_study(path: str | os.PathLike, out: str | os.PathLike) -> Study:
         source=p.read_text(),
         varying=_varied(cases.values()),
     )
+    from sqwarp.scene.column import check_deposition
+
     for t in study.tasks():
         try:
-            load_config(t.config)
+            check_deposition(load_config(t.config))
         except ConfigError as exc:
             raise StudyError(f"case {t.case} (seed {t.seed}): {exc}") from None
     return study

@@ -149,8 +149,10 @@ def test_cli_missing_file_and_non_empty_out(tmp_path, capsys):
 
 
 def test_all_shipped_configs_validate():
-    """Every TOML under configs/ validates (the study cases, verification scenes and the demo); a study file
-    (a [study] table) validates as a study, which validates each of its case configs."""
+    """Every TOML under configs/ validates (the study cases, verification scenes and the demo), its deposition
+    time included (``check_deposition``); a study file (a [study] table) validates as a study, which validates
+    each of its case configs."""
+    from sqwarp.scene.column import check_deposition
     from sqwarp.study import load_study
 
     files = sorted(CONFIG_DIR.rglob("*.toml"))
@@ -159,7 +161,7 @@ def test_all_shipped_configs_validate():
         if "study" in tomllib.loads(f.read_text()):
             assert load_study(f, "/nonexistent").tasks()
         else:
-            load_config(f)
+            check_deposition(load_config(f))
 
 
 def test_resolved_config_round_trip():
@@ -203,3 +205,53 @@ def test_narrowphase_precision_reaches_solver():
     assert solver.precision == "float64"
     with pytest.raises(ValueError, match="precision"):
         Solver(model, 1e-6, precision="float16")
+
+
+def test_deposition_max_time_covers_the_lattice_fall(tmp_path, capsys):
+    """A column whose first settling stage would end before the top of its generated lattice has landed is rejected
+    before anything runs: the stage's trim would delete particles still falling, and the column would stand lower
+    than column.height (a tall A3-B2 column at deposition.max_time = 0.6 s kept 18,304 of 27,701 particles and
+    stood 0.129 m instead of 0.18 m). Reference: the free-fall time sqrt(2 h / g) of the lattice's top, with h
+    checked against the lattice the deposition generates (float64 positions): the highest particle's top lies at
+    or below h (the bound is never short) and within three lattice spacings of it (one spare layer, the partial
+    last layer and the margin; the bound is not loose). The threshold is exact arithmetic (the fall plus
+    deposition.min_time), tested just above and below. `sqwarp run` exits 2 naming the key and writes nothing;
+    `sqwarp study` names the case."""
+    import math
+
+    from sqwarp.config import column_shape
+    from sqwarp.scene.column import _generate, check_deposition, landing_time
+    from sqwarp.study import StudyError, load_study
+
+    raw = tomllib.loads((CONFIG_DIR / "study" / "tall_A3_B2.toml").read_text())
+    cfg = load_config(raw)
+    shape = column_shape(cfg)
+    x, _ = _generate(cfg, shape)
+    t_land = landing_time(cfg)
+    h = 0.5 * 9.81 * t_land**2
+    z_top = float(x[:, 2].max()) + shape.bounding_radius
+    spacing = 2.0 * shape.bounding_radius * cfg.sections["column"]["spacing_factor"]
+    assert z_top <= h <= z_top + 3.0 * spacing
+    assert t_land == pytest.approx(math.sqrt(2.0 * z_top / 9.81), rel=0.02)  # 2.95 m: about 0.78 s
+    need = t_land + cfg.sections["deposition"]["min_time"]
+    check_deposition(load_config(_set(raw, "deposition.max_time", need * (1 + 1e-12))))
+    for short in (0.6, need * (1 - 1e-9)):
+        with pytest.raises(ConfigError) as ei:
+            check_deposition(load_config(_set(raw, "deposition.max_time", short)))
+        assert "deposition.max_time" in str(ei.value) and f"{need:.3g} s" in str(ei.value)
+    # a prepared column starts after the deposition: nothing to check
+    prep = tmp_path / "prepared.h5"
+    prep.write_bytes(b"")
+    check_deposition(load_config(_set(_set(raw, "deposition.max_time", 0.6), "column.prepared", str(prep))))
+
+    bad = tmp_path / "tall.toml"
+    bad.write_text(_dump(_set(raw, "deposition.max_time", 0.6)))
+    out = tmp_path / "run"
+    assert main(["run", str(bad), "--out", str(out), "--device", "cpu", "--quiet"]) == 2
+    assert "deposition.max_time" in capsys.readouterr().err
+    assert not out.exists()
+    study = tmp_path / "study.toml"
+    study.write_text('[study]\nname = "s"\nbase = "tall.toml"\nseeds = [1]\n[[group]]\nname = "tall_A3"\n')
+    with pytest.raises(StudyError, match=r"case tall_A3 \(seed 1\).*deposition\.max_time"):
+        load_study(study, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
