@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg_src = args.config
             out = args.out
         from sqwarp.config import load_config
-        from sqwarp.scene.column import check_deposition
+        from sqwarp.scene.lattice import check_deposition
 
         cfg = load_config(cfg_src)  # bad input stops here, before Warp starts
         check_deposition(cfg)

@@ -1122,7 +1122,7 @@ def run(
         ConfigMismatchError: resume with a config that differs from the run's own (nothing is written).
         SimulationError: the state became non-finite (the last checkpoint is kept).
     """
-    from sqwarp.scene.column import check_deposition
+    from sqwarp.scene.lattice import check_deposition
 
     cfg = config if isinstance(config, Config) else load_config(config)  # bad input stops here
     check_deposition(cfg)

@@ -295,7 +295,7 @@ def load_study(path: str | os.PathLike, out: str | os.PathLike) -> Study:
         source=p.read_text(),
         varying=_varied(cases.values()),
     )
-    from sqwarp.scene.column import check_deposition
+    from sqwarp.scene.lattice import check_deposition
 
     for t in study.tasks():
         try:

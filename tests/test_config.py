@@ -152,7 +152,7 @@ def test_all_shipped_configs_validate():
     """Every TOML under configs/ validates (the study cases, verification scenes and the demo), its deposition
     time included (``check_deposition``); a study file (a [study] table) validates as a study, which validates
     each of its case configs."""
-    from sqwarp.scene.column import check_deposition
+    from sqwarp.scene.lattice import check_deposition
     from sqwarp.study import load_study
 
     files = sorted(CONFIG_DIR.rglob("*.toml"))
@@ -220,7 +220,8 @@ def test_deposition_max_time_covers_the_lattice_fall(tmp_path, capsys):
     import math
 
     from sqwarp.config import column_shape
-    from sqwarp.scene.column import _generate, check_deposition, landing_time
+    from sqwarp.scene.column import _generate
+    from sqwarp.scene.lattice import check_deposition, landing_time
     from sqwarp.study import StudyError, load_study
 
     raw = tomllib.loads((CONFIG_DIR / "study" / "tall_A3_B2.toml").read_text())

@@ -31,11 +31,14 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sqwarp.model import PlaneWall
 from sqwarp.shapes import Superquadric
+
+if TYPE_CHECKING:
+    from sqwarp.model import PlaneWall
 
 Orientation = str | float | None
 
@@ -290,6 +293,8 @@ def box_walls(lo: Sequence[float], hi: Sequence[float], *, top: bool = False) ->
     Returns:
         ``[floor (z = lo_z, +z), x_lo (+x), x_hi (-x), y_lo (+y), y_hi (-y)]`` (+ ``top`` (-z)), named so.
     """
+    from sqwarp.model import PlaneWall  # the model brings Warp: imported when walls are built, not with the module
+
     lo_, hi_ = _as_box(lo, hi, "box")
     lo3 = tuple(float(c) for c in lo_)
     hi3 = tuple(float(c) for c in hi_)

@@ -1,0 +1,82 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The lattice that a column's deposition starts from, sized from the config alone (NumPy, no Warp at import, so
+``sqwarp study`` can check every case before anything runs): its region, and the time its top takes to land
+(:func:`check_deposition`)."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+from sqwarp.config import Config, ConfigError, column_shape
+
+if TYPE_CHECKING:
+    from sqwarp.shapes import Superquadric
+
+PHI_RCP = 0.62
+"""Packing fraction used to size the generated lattice (about random close packing)."""
+
+
+def lattice_region(cfg: Config, shape: Superquadric) -> tuple[tuple, tuple, int]:
+    """The box ``(lo, hi)`` [m] that the deposition's lattice (step 1 of :mod:`sqwarp.scene.column`) fills and
+    the number of particles it keeps (``n_target``): enough layers for ``fill_factor`` x the particles a random
+    close packing (phi ~ 0.62) of the target column holds, bounding spheres apart. ``hi[2]`` may lie far above the
+    box (it has no lid): the particles fall together as one block."""
+    from sqwarp.scene.packing import lattice_capacity
+
+    Lx, Ly, _ = cfg.sections["domain"]["size"]
+    tube = cfg.sections["run"]["kind"] == "tube"
+    if tube:
+        t = cfg.sections["tube"]
+        Rt = 0.5 * t["diameter"]
+        height, fill, spacing = t["height"], t["fill_factor"], 1.03
+        lo = (0.5 * Lx - Rt, 0.5 * Ly - Rt, 0.0)
+        hi = (0.5 * Lx + Rt, 0.5 * Ly + Rt, height)
+    else:
+        col = cfg.sections["column"]
+        height, fill, spacing = col["height"], col["fill_factor"], col["spacing_factor"]
+        lo, hi = (0.0, 0.0, 0.0), (col["length"], Ly, height)
+    footprint = math.pi * Rt**2 if tube else (hi[0] - lo[0]) * (hi[1] - lo[1])
+    n_target = int(math.ceil(fill * PHI_RCP * footprint * height / shape.volume))
+    nx, ny, _ = lattice_capacity(
+        shape.bounding_radius, lo, (hi[0], hi[1], lo[2] + 1.0), spacing_factor=spacing, jitter=0.3
+    )
+    per_layer = nx * ny
+    if tube:
+        per_layer = max(1, int(per_layer * math.pi / 4.0))
+    layers = int(math.ceil(n_target / max(per_layer, 1))) + 1
+    top = (layers + 1) * 2.0 * shape.bounding_radius * spacing
+    return lo, (hi[0], hi[1], top), n_target
+
+
+def landing_time(cfg: Config) -> float:
+    """Free-fall time [s] of the top of the deposition's lattice to the floor, sqrt(2 z_top / |g|) (``z_top``:
+    the top of the region the lattice fills). Until then the highest particles are still in the air, so the first
+    settling stage must last longer, or its trim deletes particles that were still falling and the column ends up
+    lower than ``column.height``. Tall columns of particles whose bounding sphere is much larger than the particle
+    (elongated, flat) start from lattices metres tall: A3-B2 at H_i = 0.18 m needs about 0.78 s."""
+    shape = column_shape(cfg)
+    _, hi, _ = lattice_region(cfg, shape)
+    g = math.sqrt(sum(c * c for c in cfg.sections["domain"]["gravity"]))
+    return math.sqrt(2.0 * hi[2] / g) if g > 0.0 else math.inf
+
+
+def check_deposition(cfg: Config) -> None:
+    """Raise :class:`~sqwarp.config.ConfigError` naming ``deposition.max_time`` when the first settling stage of a
+    column or tube run would end before the top of the lattice has landed and settled for ``deposition.min_time``
+    (:func:`landing_time`); a run that starts from ``column.prepared`` or has explicit particles is not checked.
+    Called before anything runs (``sqwarp run``, ``sqwarp study``)."""
+    kind = cfg.sections["run"]["kind"]
+    if kind not in ("column", "tube") or (kind == "column" and cfg.sections["column"]["prepared"]):
+        return
+    dep = cfg.sections["deposition"]
+    need = landing_time(cfg) + dep["min_time"]
+    if dep["max_time"] < need:
+        _, hi, _ = lattice_region(cfg, column_shape(cfg))
+        raise ConfigError(
+            "deposition.max_time",
+            f"{dep['max_time']:g} s is too short for this column: the generated lattice stands {hi[2]:.3g} m tall "
+            f"(bounding spheres apart), its top needs {need - dep['min_time']:.3g} s to fall to the floor, and the "
+            f"first settling stage would trim particles still falling; use at least {need:.3g} s (the fall plus "
+            "deposition.min_time)",
+        )
