@@ -209,14 +209,14 @@ def test_narrowphase_precision_reaches_solver():
 
 def test_deposition_max_time_covers_the_lattice_fall(tmp_path, capsys):
     """A column whose first settling stage would end before the top of its generated lattice has landed is rejected
-    before anything runs: the stage's trim would delete particles still falling, and the column would stand lower
-    than column.height (a tall A3-B2 column at deposition.max_time = 0.6 s kept 18,304 of 27,701 particles and
-    stood 0.129 m instead of 0.18 m). Reference: the free-fall time sqrt(2 h / g) of the lattice's top, with h
-    checked against the lattice the deposition generates (float64 positions): the highest particle's top lies at
-    or below h (the bound is never short) and within three lattice spacings of it (one spare layer, the partial
-    last layer and the margin; the bound is not loose). The threshold is exact arithmetic (the fall plus
-    deposition.min_time), tested just above and below. `sqwarp run` exits 2 naming the key and writes nothing;
-    `sqwarp study` names the case."""
+    before anything runs: the stage's trim would delete particles still falling, and the column would stand
+    lower than column.height (a tall A3-B2 column at deposition.max_time = 0.6 s kept 18,304 of 27,701 particles
+    and stood 0.129 m instead of 0.18 m). Reference: the free-fall time sqrt(2 (h - H_i) / g) of the lattice's
+    top to the target height, with h checked against the lattice the deposition generates (float64 positions):
+    the highest particle's top lies at or below h (the bound is never short) and within three lattice spacings
+    of it (one spare layer, the partial last layer and the margin; the bound is not loose). The threshold is
+    exact arithmetic (the fall from h to column.height), tested just above and below. `sqwarp run` exits 2
+    naming the key and writes nothing; `sqwarp study` names the case."""
     import math
 
     from sqwarp.config import column_shape
@@ -229,17 +229,18 @@ def test_deposition_max_time_covers_the_lattice_fall(tmp_path, capsys):
     shape = column_shape(cfg)
     x, _ = _generate(cfg, shape)
     t_land = landing_time(cfg)
-    h = 0.5 * 9.81 * t_land**2
+    H = cfg.sections["column"]["height"]
+    h = H + 0.5 * 9.81 * t_land**2  # the lattice top the check assumed
     z_top = float(x[:, 2].max()) + shape.bounding_radius
     spacing = 2.0 * shape.bounding_radius * cfg.sections["column"]["spacing_factor"]
     assert z_top <= h <= z_top + 3.0 * spacing
-    assert t_land == pytest.approx(math.sqrt(2.0 * z_top / 9.81), rel=0.02)  # 2.95 m: about 0.78 s
-    need = t_land + cfg.sections["deposition"]["min_time"]
+    assert t_land == pytest.approx(math.sqrt(2.0 * (z_top - H) / 9.81), rel=0.02)  # 2.94 m: about 0.75 s
+    need = t_land
     check_deposition(load_config(_set(raw, "deposition.max_time", need * (1 + 1e-12))))
     for short in (0.6, need * (1 - 1e-9)):
         with pytest.raises(ConfigError) as ei:
             check_deposition(load_config(_set(raw, "deposition.max_time", short)))
-        assert "deposition.max_time" in str(ei.value) and f"{need:.3g} s" in str(ei.value)
+        assert "deposition.max_time" in str(ei.value) and f"{need:.3g} s to fall" in str(ei.value)
     # a prepared column starts after the deposition: nothing to check
     prep = tmp_path / "prepared.h5"
     prep.write_bytes(b"")

@@ -156,6 +156,37 @@ def test_result_survives_sigkill(tmp_path):
         np.testing.assert_array_equal(f["series/contact_count"][...], [0, 1, 2])
 
 
+def test_frame_append_leaves_earlier_chunks_untouched(tmp_path):
+    """Crash safety of the frames (the reference: the stored bytes themselves). A process killed while it writes a
+    frame can damage only what it was writing; a compressed chunk holding several frames is rewritten whole at
+    every append into it, so a kill there used to leave the earlier frames unreadable ("filter returned failure
+    during read") and the resume could not truncate the file to its checkpoint. Each /frames dataset is therefore
+    chunked one frame per chunk, and appending frames and series samples (then truncating, as a resume does) must
+    leave every earlier frame's stored chunk byte-for-byte as it was (exact comparison of the raw chunks)."""
+    path = tmp_path / "chunks.h5"
+    fields = ("position", "quaternion", "velocity", "angular_velocity")
+
+    def frame(w, k):
+        a = np.full((N, 3), k, np.float32)
+        w.append_frame(0.1 * k, a, np.tile([0.0, 0, 0, 1], (N, 1)), a, a)
+        w.append_series({name: k for name in REQUIRED_SERIES})
+
+    def raw(f, k):
+        return {name: f["frames"][name].id.read_direct_chunk((k, 0, 0))[1] for name in fields}
+
+    with ResultWriter(path, particles=_particles(), attrs=ATTRS) as w:
+        for k in range(3):
+            frame(w, k)
+        f = w.file
+        assert all(f["frames"][name].chunks[0] == 1 for name in fields)
+        before = [raw(f, k) for k in range(3)]
+        for k in range(3, 6):
+            frame(w, k)
+        assert [raw(f, k) for k in range(3)] == before
+        w.truncate_after(0.45)  # keeps frames 0-4
+        assert w.frame_count == 5 and [raw(f, k) for k in range(3)] == before
+
+
 def test_truncate_after_and_resume(tmp_path):
     """Reference: the times written. Resuming from a checkpoint at t = 0.2 s (mode 'a', truncate_after) must
     drop exactly the frames/series with t > 0.2 s and continue appending behind them, so the resumed file

@@ -282,7 +282,8 @@ def test_tiny_tube_collapse(tmp_path, device):
         "domain": {"size": [0.3, 0.3, 0.15]},
         "tube": {"diameter": 0.06, "height": 0.06, "lift_speed": 1.0},
         "time": {"dt": 3.0e-5, "end_time": 0.3},
-        "deposition": {"max_time": 0.2, "min_time": 0.03, "ke_ratio": 1.0e-3},
+        # 0.3 s: the lattice's top (0.34 m, check_deposition) needs 0.24 s to fall to the tube's height
+        "deposition": {"max_time": 0.3, "min_time": 0.03, "ke_ratio": 1.0e-3},
         "rest": {"min_time": 0.3},
         "output": {"frame_interval": 0.1, "series_interval": 0.01, "render_times": [], "checkpoint_interval": 0.1},
     }

@@ -229,9 +229,6 @@ def write_schema_docs(path: str | os.PathLike) -> None:
 _INT_SERIES_SUFFIXES = ("_count", "_failures", "_fallbacks")
 _COMPRESSION = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
 _SERIES_CHUNK = 1024
-# Target bytes of one /frames chunk: several small frames per chunk compress better, one large frame per
-# chunk keeps appends cheap (a chunk is rewritten whenever a frame lands in it).
-_FRAME_CHUNK_BYTES = 1 << 18
 _CHECKPOINT_FORMAT = "sqwarp-checkpoint-1"
 _PREPARED_FORMAT = "sqwarp-prepared-1"
 
@@ -397,14 +394,15 @@ class ResultWriter:
     def _create_frames(self, g) -> None:
         n = self.n_particles
         g.create_dataset("time", shape=(0,), maxshape=(None,), chunks=(_SERIES_CHUNK,), dtype=np.float64)
+        # one frame per compressed chunk: appending a frame writes a new chunk and never rewrites one that holds
+        # earlier frames, so a process killed while writing can damage only the frame it was writing (after the
+        # last checkpoint, which a resume drops); several frames per chunk would put the earlier ones at risk
         for k, tail in FRAME_FIELDS.items():
-            frame_bytes = max(1, n) * int(np.prod(tail)) * 4
-            per_chunk = int(np.clip(_FRAME_CHUNK_BYTES // frame_bytes, 1, 64))
             g.create_dataset(
                 k,
                 shape=(0, n, *tail),
                 maxshape=(None, n, *tail),
-                chunks=(per_chunk, max(1, n), *tail),
+                chunks=(1, max(1, n), *tail),
                 dtype=np.float32,
                 **_COMPRESSION,
             )

@@ -50,33 +50,37 @@ def lattice_region(cfg: Config, shape: Superquadric) -> tuple[tuple, tuple, int]
 
 
 def landing_time(cfg: Config) -> float:
-    """Free-fall time [s] of the top of the deposition's lattice to the floor, sqrt(2 z_top / |g|) (``z_top``:
-    the top of the region the lattice fills). Until then the highest particles are still in the air, so the first
-    settling stage must last longer, or its trim deletes particles that were still falling and the column ends up
-    lower than ``column.height``. Tall columns of particles whose bounding sphere is much larger than the particle
-    (elongated, flat) start from lattices metres tall: A3-B2 at H_i = 0.18 m needs about 0.78 s."""
+    """Free-fall time [s] from the top of the deposition's lattice down to the target height, sqrt(2 (z_top - H) /
+    |g|) (``z_top``: the top of the region the lattice fills, at or a few lattice spacings above its highest
+    particle; ``H``: ``column.height`` or ``tube.height``). Before then the highest particle is still above H
+    whatever the collisions do (they only slow it), so a first settling stage that ends earlier trims particles
+    that are still falling and the column ends up lower than H. Tall columns of particles whose bounding sphere is
+    much larger than the particle (elongated, flat) start from lattices metres tall: A3-B2 at H = 0.18 m needs
+    0.75 s."""
     shape = column_shape(cfg)
     _, hi, _ = lattice_region(cfg, shape)
+    tube = cfg.sections["run"]["kind"] == "tube"
+    height = cfg.sections["tube" if tube else "column"]["height"]
     g = math.sqrt(sum(c * c for c in cfg.sections["domain"]["gravity"]))
-    return math.sqrt(2.0 * hi[2] / g) if g > 0.0 else math.inf
+    return math.sqrt(2.0 * max(hi[2] - height, 0.0) / g) if g > 0.0 else math.inf
 
 
 def check_deposition(cfg: Config) -> None:
     """Raise :class:`~sqwarp.config.ConfigError` naming ``deposition.max_time`` when the first settling stage of a
-    column or tube run would end before the top of the lattice has landed and settled for ``deposition.min_time``
+    column or tube run would end before the top of the lattice can have fallen to the target height
     (:func:`landing_time`); a run that starts from ``column.prepared`` or has explicit particles is not checked.
     Called before anything runs (``sqwarp run``, ``sqwarp study``)."""
     kind = cfg.sections["run"]["kind"]
     if kind not in ("column", "tube") or (kind == "column" and cfg.sections["column"]["prepared"]):
         return
     dep = cfg.sections["deposition"]
-    need = landing_time(cfg) + dep["min_time"]
+    need = landing_time(cfg)
     if dep["max_time"] < need:
         _, hi, _ = lattice_region(cfg, column_shape(cfg))
         raise ConfigError(
             "deposition.max_time",
             f"{dep['max_time']:g} s is too short for this column: the generated lattice stands {hi[2]:.3g} m tall "
-            f"(bounding spheres apart), its top needs {need - dep['min_time']:.3g} s to fall to the floor, and the "
-            f"first settling stage would trim particles still falling; use at least {need:.3g} s (the fall plus "
-            "deposition.min_time)",
+            f"(bounding spheres apart), its top needs {need:.3g} s to fall to the target height, and the first "
+            "settling stage would trim particles still falling; use a longer time (the shipped tall A3-B2 "
+            "columns use the fall plus 0.45 s)",
         )
