@@ -28,7 +28,7 @@ import numpy as np
 
 from sqwarp.config import SCHEMA, Config, column_shape
 from sqwarp.model import Material, Model, PlaneWall
-from sqwarp.scene.lattice import lattice_region
+from sqwarp.scene.lattice import TUBE_SPACING, lattice_region
 
 GATE = 5
 """Index of the gate in the wall list of a column scene."""
@@ -346,7 +346,7 @@ def _generate(cfg: Config, shape) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(cfg.sections["run"]["seed"])
     tube = cfg.sections["run"]["kind"] == "tube"
     if tube:
-        orient, spacing = "random", 1.03
+        orient, spacing = "random", TUBE_SPACING
     else:
         orient, spacing = cfg.sections["column"]["orientation"], cfg.sections["column"]["spacing_factor"]
     lo, hi, n_target = lattice_region(cfg, shape)

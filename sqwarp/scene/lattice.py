@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """The lattice that a column's deposition starts from, sized from the config alone (NumPy, no Warp at import, so
-``sqwarp study`` can check every case before anything runs): its region, and the time its top takes to land
-(:func:`check_deposition`)."""
+``sqwarp study`` can check every case before anything runs): its region, and the time its top takes to fall to
+the target height (:func:`check_deposition`)."""
 
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ if TYPE_CHECKING:
 
 PHI_RCP = 0.62
 """Packing fraction used to size the generated lattice (about random close packing)."""
+TUBE_SPACING = 1.03
+"""Lattice spacing / bounding diameter of a tube run's lattice (a column's is ``column.spacing_factor``)."""
 
 
 def lattice_region(cfg: Config, shape: Superquadric) -> tuple[tuple, tuple, int]:
@@ -29,7 +31,7 @@ def lattice_region(cfg: Config, shape: Superquadric) -> tuple[tuple, tuple, int]
     if tube:
         t = cfg.sections["tube"]
         Rt = 0.5 * t["diameter"]
-        height, fill, spacing = t["height"], t["fill_factor"], 1.03
+        height, fill, spacing = t["height"], t["fill_factor"], TUBE_SPACING
         lo = (0.5 * Lx - Rt, 0.5 * Ly - Rt, 0.0)
         hi = (0.5 * Lx + Rt, 0.5 * Ly + Rt, height)
     else:
