@@ -502,30 +502,44 @@ class LocalExecutor:
         """Run every task; ``on_done(outcome)`` is called (in a worker thread, serialised) as each ends."""
         todo = list(tasks)
         lock = threading.Lock()
+        # which slots are still in their loop, kept here rather than asked of Thread.is_alive(): on CPython 3.11 a
+        # Ctrl-C that interrupts Thread.join() marks the joined thread as ended while it still runs (the bpo-45274
+        # clean-up releases the running thread's state lock), so the study would count no running case and not
+        # wait for its checkpoint
+        live = [True] * len(self.slots)
+        all_ended = threading.Event()
 
-        def slot_loop(env: Mapping[str, str], dev: str) -> None:
-            while True:
+        def slot_loop(k: int, env: Mapping[str, str], dev: str) -> None:
+            try:
+                while True:
+                    with lock:
+                        if not todo or _STOPPING.is_set():
+                            return
+                        t = todo.pop(0)
+                    outcome = execute_task(Task(**(t.to_dict() | {"device": t.device or dev})), env=env)
+                    with lock:
+                        on_done(outcome)
+            finally:
                 with lock:
-                    if not todo or _STOPPING.is_set():
-                        return
-                    t = todo.pop(0)
-                outcome = execute_task(Task(**(t.to_dict() | {"device": t.device or dev})), env=env)
-                with lock:
-                    on_done(outcome)
+                    live[k] = False
+                    if not any(live):
+                        all_ended.set()
 
-        threads = [threading.Thread(target=slot_loop, args=(env, dev), daemon=True) for env, dev, _ in self.slots]
+        threads = [
+            threading.Thread(target=slot_loop, args=(k, env, dev), daemon=True)
+            for k, (env, dev, _) in enumerate(self.slots)
+        ]
         for th in threads:
             th.start()
         try:
-            for th in threads:
-                while th.is_alive():
-                    th.join(0.5)  # wake up for KeyboardInterrupt
+            while not all_ended.wait(0.5):  # wake up for KeyboardInterrupt
+                pass
         except KeyboardInterrupt:
             # the workers got the same SIGINT: each finishes its block and writes a checkpoint; wait for that, however
             # long (a CPU settling chunk can take minutes). A second Ctrl-C (which the workers also get: they stop
             # at once) ends the wait; each run then resumes from its last checkpoint
             _STOPPING.set()
-            running = sum(th.is_alive() for th in threads)
+            running = sum(live)
             previous = None
             if running and threading.current_thread() is threading.main_thread():
                 # the second Ctrl-C ends the study at once, the way an unhandled Ctrl-C does (killed by SIGINT; a
@@ -538,9 +552,8 @@ class LocalExecutor:
                     "a checkpoint (Ctrl-C again to stop at once)\n"
                 )
                 sys.stderr.flush()
-            for th in threads:
-                while th.is_alive():
-                    th.join(0.5)  # a second Ctrl-C ends the process in _die_by_sigint
+            while not all_ended.wait(0.5):  # a second Ctrl-C ends the process in _die_by_sigint
+                pass
             if previous is not None:
                 signal.signal(signal.SIGINT, previous)  # a caller from Python gets its own Ctrl-C back
             raise

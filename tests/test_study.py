@@ -18,6 +18,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -280,6 +281,49 @@ def test_failed_case_is_retried_once_then_reported(tmp_path, tiny_study):
     assert log.count(" start bad seed 1\n") == 2
 
 
+def test_local_executor_waits_for_its_running_case_on_ctrl_c(tmp_path, monkeypatch, capsys):
+    """Ctrl-C (a real SIGINT to the main thread, as a terminal sends) while one of two slots runs a case and the
+    other has already ended (nothing left for it): ``LocalExecutor.map`` says it waits for 1 running case, does
+    wait until that case has ended (its outcome reaches ``on_done``) and only then re-raises KeyboardInterrupt.
+    The reference is the case itself, a stand-in for ``execute_task`` that returns only when the test releases it,
+    after the interrupt. Deterministic: on CPython 3.11 a Ctrl-C that interrupts ``Thread.join`` marks the joined,
+    still running thread as ended, and an executor that counted ``Thread.is_alive()`` found no running case here."""
+    import sqwarp.study as st
+
+    started, release = threading.Event(), threading.Event()
+
+    def case(task, env=None):
+        started.set()
+        release.wait(30)
+        return {"case": task.case, "seed": task.seed, "status": "done", "released": release.is_set()}
+
+    monkeypatch.setattr(st, "execute_task", case)
+    main_thread = threading.main_thread().ident
+
+    def ctrl_c():
+        started.wait(30)
+        time.sleep(0.3)  # the main thread is in map's wait by now
+        signal.pthread_kill(main_thread, signal.SIGINT)
+        time.sleep(0.5)  # map must still be waiting; it cannot end before the case does
+        release.set()
+
+    task = st.Task(case="c", seed=1, out=str(tmp_path / "run"), config={}, log=str(tmp_path / "c.log"))
+    outcomes = []
+    st._STOPPING.clear()
+    interrupter = threading.Thread(target=ctrl_c, daemon=True)
+    interrupter.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            LocalExecutor("cpu", workers=2).map([task], outcomes.append)
+    finally:
+        release.set()
+        interrupter.join(30)
+        st._STOPPING.clear()
+    assert outcomes == [{"case": "c", "seed": 1, "status": "done", "released": True}]
+    assert "stopping: waiting for 1 running case to write a checkpoint" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the caller's Ctrl-C is given back
+
+
 def _runs_state(out: Path) -> tuple[list[Path], list[Path]]:
     runs = [d for d in (out / "runs").glob("*/seed*") if d.is_dir()] if (out / "runs").exists() else []
     done = [d for d in runs if (d / "summary.json").exists()]
@@ -299,6 +343,43 @@ def _workers(pid: int) -> list[int]:
     return out
 
 
+def _stopped(pid: int) -> bool:
+    """Whether process ``pid`` exists and is stopped (state T in /proc/pid/stat; Linux)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] in ("T", "t")
+
+
+def _hold_workers_mid_case(proc: subprocess.Popen, out: Path, timeout: float) -> list[int]:
+    """Wait until the study ``proc`` has a finished run and one part-way, then stop (SIGSTOP) its workers and
+    return their ids once at least one of them is held with a run still part-way. Stopping them is not enough
+    alone: a worker can end (its run finished) between being listed and being stopped, and the next one is not
+    listed until it has exec'd; then nothing would be held and the study's Ctrl-C would find no running case.
+    Such a try lets the workers go (SIGCONT) and waits again."""
+    t_end = time.time() + timeout
+    while time.time() < t_end:
+        assert proc.poll() is None, "the study ended before it could be interrupted"
+        done, partial = _runs_state(out)
+        if done and partial:
+            workers = _workers(proc.pid)
+            for w in workers:
+                with contextlib.suppress(ProcessLookupError):  # one that has just ended
+                    os.kill(w, signal.SIGSTOP)
+            t_stop = time.time() + 2.0  # SIGSTOP is delivered asynchronously
+            while not any(_stopped(w) for w in workers) and time.time() < t_stop:
+                time.sleep(0.01)
+            held = [w for w in workers if _stopped(w)]
+            if held and _runs_state(out)[1]:
+                return workers
+            for w in workers:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(w, signal.SIGCONT)
+        time.sleep(0.1)
+    pytest.fail("no worker could be held with a finished and a partial run")
+
+
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, "twice"], ids=["SIGKILL", "SIGINT", "SIGINT-twice"])
 def test_killed_study_restarts_without_losing_work(tmp_path, sig):
     """The local executor killed (SIGKILL, as a scheduler would) or interrupted (SIGINT to its process group, as
@@ -316,25 +397,22 @@ def test_killed_study_restarts_without_losing_work(tmp_path, sig):
     cmd = [sys.executable, "-m", "sqwarp.cli", "study", str(p), "--out", str(out), "--device", "cpu"]
     err = open(tmp_path / "study.err", "w")  # noqa: SIM115 - closed after the process ends
     proc = subprocess.Popen([*cmd, "--workers", "2", "--quiet"], cwd=ROOT, start_new_session=True, stderr=err)
-    t_end = time.time() + 240
-    while time.time() < t_end:
-        done, partial = _runs_state(out)
-        if done and partial:
-            break
-        assert proc.poll() is None, "the study ended before it could be killed"
-        time.sleep(0.1)
-    else:
-        pytest.fail("no finished and partial run at the same time")
     if sig == signal.SIGKILL:
+        t_end = time.time() + 240
+        while time.time() < t_end:
+            done, partial = _runs_state(out)
+            if done and partial:
+                break
+            assert proc.poll() is None, "the study ended before it could be killed"
+            time.sleep(0.1)
+        else:
+            pytest.fail("no finished and partial run at the same time")
         os.killpg(proc.pid, sig)
     else:
-        # the workers are held (SIGSTOP) while the Ctrl-C arrives, so the study is sure to find them running and
-        # to wait for them, whatever the scheduling: then either they go on (one Ctrl-C: they finish their block
-        # and checkpoint) or a second Ctrl-C ends the wait at once (they die with the study)
-        workers = _workers(proc.pid)
-        for w in workers:
-            with contextlib.suppress(ProcessLookupError):  # one that has just ended
-                os.kill(w, signal.SIGSTOP)
+        # a worker is held (SIGSTOP) mid-case while the Ctrl-C arrives, so the study is sure to find a running
+        # case and to wait for it, whatever the scheduling: then either the workers go on (one Ctrl-C: they finish
+        # their block and checkpoint) or a second Ctrl-C ends the wait at once (they die with the study)
+        workers = _hold_workers_mid_case(proc, out, timeout=240)
         os.killpg(proc.pid, signal.SIGINT)
         wait_msg = re.compile(r"stopping: waiting for [12] running cases? to write a checkpoint")
         t_end = time.time() + 30
