@@ -28,7 +28,7 @@ import numpy as np
 
 from sqwarp.config import SCHEMA, Config, column_shape
 from sqwarp.model import Material, Model, PlaneWall
-from sqwarp.scene.lattice import TUBE_SPACING, lattice_region
+from sqwarp.scene.lattice import lattice_region, lattice_spacing
 
 GATE = 5
 """Index of the gate in the wall list of a column scene."""
@@ -345,12 +345,9 @@ def _generate(cfg: Config, shape) -> tuple[np.ndarray, np.ndarray]:
     Lx, Ly, _ = cfg.sections["domain"]["size"]
     rng = np.random.default_rng(cfg.sections["run"]["seed"])
     tube = cfg.sections["run"]["kind"] == "tube"
-    if tube:
-        orient, spacing = "random", TUBE_SPACING
-    else:
-        orient, spacing = cfg.sections["column"]["orientation"], cfg.sections["column"]["spacing_factor"]
+    orient = "random" if tube else cfg.sections["column"]["orientation"]
     lo, hi, n_target = lattice_region(cfg, shape)
-    x, q = lattice_pack(shape, lo, hi, rng=rng, orientation=orient, spacing_factor=spacing, jitter=0.3)
+    x, q = lattice_pack(shape, lo, hi, rng=rng, orientation=orient, spacing_factor=lattice_spacing(cfg), jitter=0.3)
     if tube:
         # keep the lattice sites whose bounding sphere lies inside the tube
         Rt = 0.5 * cfg.sections["tube"]["diameter"]

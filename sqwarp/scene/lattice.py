@@ -19,6 +19,12 @@ TUBE_SPACING = 1.03
 """Lattice spacing / bounding diameter of a tube run's lattice (a column's is ``column.spacing_factor``)."""
 
 
+def lattice_spacing(cfg: Config) -> float:
+    """Lattice spacing / bounding diameter of the run's lattice: ``column.spacing_factor`` for a column,
+    :data:`TUBE_SPACING` for a tube."""
+    return TUBE_SPACING if cfg.sections["run"]["kind"] == "tube" else cfg.sections["column"]["spacing_factor"]
+
+
 def lattice_region(cfg: Config, shape: Superquadric) -> tuple[tuple, tuple, int]:
     """The box ``(lo, hi)`` [m] that the deposition's lattice (step 1 of :mod:`sqwarp.scene.column`) fills and
     the number of particles it keeps (``n_target``): enough layers for ``fill_factor`` x the particles a random
@@ -31,13 +37,14 @@ def lattice_region(cfg: Config, shape: Superquadric) -> tuple[tuple, tuple, int]
     if tube:
         t = cfg.sections["tube"]
         Rt = 0.5 * t["diameter"]
-        height, fill, spacing = t["height"], t["fill_factor"], TUBE_SPACING
+        height, fill = t["height"], t["fill_factor"]
         lo = (0.5 * Lx - Rt, 0.5 * Ly - Rt, 0.0)
         hi = (0.5 * Lx + Rt, 0.5 * Ly + Rt, height)
     else:
         col = cfg.sections["column"]
-        height, fill, spacing = col["height"], col["fill_factor"], col["spacing_factor"]
+        height, fill = col["height"], col["fill_factor"]
         lo, hi = (0.0, 0.0, 0.0), (col["length"], Ly, height)
+    spacing = lattice_spacing(cfg)
     footprint = math.pi * Rt**2 if tube else (hi[0] - lo[0]) * (hi[1] - lo[1])
     n_target = int(math.ceil(fill * PHI_RCP * footprint * height / shape.volume))
     nx, ny, _ = lattice_capacity(
