@@ -200,6 +200,12 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
             "time cap of each settling stage [s]; at least the lattice top's fall to the column height",
         ),
         "min_time": (NONNEG, 0.02, "minimum duration of each settling stage [s]"),
+        "insertion": (
+            _str("lattice", "random"),
+            "lattice",
+            "how the particles are generated: a lattice of bounding spheres, or random sequential insertion "
+            "with the exact overlap test (denser for elongated and flat particles)",
+        ),
     },
     "rest": {
         "ke_ratio": (

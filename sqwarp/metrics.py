@@ -517,6 +517,29 @@ def runout_layers(
     return float(prof["front"][last] - wall_x)
 
 
+def front_end_time(time: np.ndarray, front: np.ndarray, d_eq: float) -> float:
+    """End of motion by the front [s]: the earliest sample time after which the front advances less than one
+    ``d_eq``, ``min {t_k : max_(j >= k) front_j - front_k < d_eq}`` over the samples with a finite front.
+
+    Args:
+        time: Sample times, shape (S,) [s], increasing.
+        front: Front position at each sample, shape (S,) [m] (``/series/front``: :func:`runout_layers` of all
+            particles; NaN where undefined).
+        d_eq: Volume-equivalent particle diameter [m].
+
+    Returns:
+        The time [s], or NaN when no sample has a finite front.
+    """
+    t = np.asarray(time, dtype=np.float64)
+    f = np.asarray(front, dtype=np.float64)
+    ok = np.isfinite(f)
+    if not ok.any():
+        return float("nan")
+    t, f = t[ok], f[ok]
+    ahead = np.maximum.accumulate(f[::-1])[::-1]  # the furthest front at or after each sample
+    return float(t[int(np.argmax(ahead - f < d_eq))])
+
+
 def deposit_height(
     x: np.ndarray,
     ext: np.ndarray,

@@ -48,6 +48,7 @@ SERIES_NAMES = (
     "newton_failures",
     "newton_fallbacks",
     "deposit_kinetic_energy",
+    "front",
 )
 
 
@@ -55,8 +56,29 @@ class RunAborted(RuntimeError):
     """Raised by the ``abort_after_checkpoints`` testing aid of :func:`run`."""
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (what ``kill``, ``timeout`` and batch schedulers send) turned into an exception by
+    :func:`raise_on_sigterm`, so a run or a study stops the way it does on Ctrl-C."""
+
+
+def raise_on_sigterm(signum: int, frame: Any) -> None:
+    """SIGTERM handler: raise :class:`Terminated` (``sqwarp run``, ``sqwarp study`` and its workers install it;
+    inside the deposition and the collapse loop :class:`_DeferredInterrupt` takes over)."""
+    raise Terminated
+
+
+def exit_status(exc: BaseException) -> int:
+    """The exit status of a process stopped by ``exc``: 143 (128 + SIGTERM) for a SIGTERM, else 130 (128 +
+    SIGINT), as a shell reports a process killed by that signal."""
+    import signal
+
+    sig = exc.signum if isinstance(exc, RunInterrupted) else (signal.SIGTERM if isinstance(exc, Terminated) else None)
+    return 128 + int(sig or signal.SIGINT)
+
+
 class RunInterrupted(KeyboardInterrupt):
-    """Ctrl-C (SIGINT) stopped :func:`run` (a :class:`KeyboardInterrupt`, so code that catches that still does).
+    """Ctrl-C (SIGINT) or SIGTERM stopped :func:`run` (a :class:`KeyboardInterrupt`, so code that catches that
+    still does).
 
     Attributes:
         out: the run directory.
@@ -66,10 +88,21 @@ class RunInterrupted(KeyboardInterrupt):
             before the first checkpoint (while the particles were generated: nothing to resume, the run must be
             started again, with ``overwrite``).
         stage: the deposition stage (1-3) the checkpoint is in (None in the collapse).
+        signum: the signal that stopped the run (``signal.SIGINT`` or ``signal.SIGTERM``).
     """
 
-    def __init__(self, out: str | Path, phase: str, time: float | None = None, stage: int | None = None) -> None:
+    def __init__(
+        self,
+        out: str | Path,
+        phase: str,
+        time: float | None = None,
+        stage: int | None = None,
+        signum: int | None = None,
+    ) -> None:
+        import signal
+
         self.out, self.phase, self.time, self.stage = Path(out), phase, time, stage
+        self.signum = int(signum if signum is not None else signal.SIGINT)
         if time is None:
             super().__init__(f"interrupted during {phase}, before the first checkpoint ({self.out})")
         elif stage is not None:
@@ -81,16 +114,18 @@ class RunInterrupted(KeyboardInterrupt):
 
 
 class _DeferredInterrupt:
-    """Context of the deposition and the collapse loop of :func:`run`: a first Ctrl-C (SIGINT) only sets
-    ``requested``, and the run writes a checkpoint at the end of the current block (settling chunk in deposition)
-    and raises :class:`RunInterrupted`, so the checkpoint holds a consistent state; a second Ctrl-C raises
-    :class:`KeyboardInterrupt` at once (the previous checkpoint stays). Active only in the main thread and where
-    SIGINT has Python's default handler (the handler is restored on exit); elsewhere ``requested`` stays False and
-    Ctrl-C behaves as it did before."""
+    """Context of the deposition and the collapse loop of :func:`run`: a first Ctrl-C (SIGINT) or SIGTERM only
+    sets ``requested`` (and ``signum``), and the run writes a checkpoint at the end of the current block (settling
+    chunk in deposition) and raises :class:`RunInterrupted`, so the checkpoint holds a consistent state; a second
+    one raises :class:`KeyboardInterrupt` (:class:`Terminated` for SIGTERM) at once (the previous checkpoint stays).
+    Active only in the main thread, for SIGINT where it has Python's default handler and for SIGTERM where it has
+    the default action or :func:`raise_on_sigterm` (the handlers are restored on exit); elsewhere ``requested``
+    stays False and the signals behave as they did before."""
 
     def __init__(self) -> None:
         self.requested = False
-        self._prev = None
+        self.signum: int | None = None
+        self._prev: dict[int, Any] = {}
 
     def __enter__(self) -> _DeferredInterrupt:
         import signal
@@ -98,7 +133,9 @@ class _DeferredInterrupt:
 
         if threading.current_thread() is threading.main_thread():
             if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-                self._prev = signal.signal(signal.SIGINT, self._handle)
+                self._prev[signal.SIGINT] = signal.signal(signal.SIGINT, self._handle)
+            if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, raise_on_sigterm):
+                self._prev[signal.SIGTERM] = signal.signal(signal.SIGTERM, self._handle)
         return self
 
     def _handle(self, signum, frame) -> None:
@@ -106,22 +143,23 @@ class _DeferredInterrupt:
         import sys
 
         if self.requested:
-            signal.signal(signal.SIGINT, self._prev)
-            self._prev = None
-            raise KeyboardInterrupt
-        self.requested = True
+            self.__exit__()
+            self.signum = signum
+            raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
+        self.requested, self.signum = True, signum
+        what = "SIGTERM" if signum == signal.SIGTERM else "interrupt"
         sys.stderr.write(
-            "\nsqwarp: interrupt: stopping at the end of the current block to write a checkpoint "
+            f"\nsqwarp: {what}: stopping at the end of the current block to write a checkpoint "
             "(Ctrl-C again to stop at once)\n"
         )
         sys.stderr.flush()
 
     def __exit__(self, *exc) -> None:
-        if self._prev is not None:
-            import signal
+        import signal
 
-            signal.signal(signal.SIGINT, self._prev)
-            self._prev = None
+        for sig, prev in self._prev.items():
+            signal.signal(sig, prev)
+        self._prev = {}
 
 
 class RunDirError(ValueError):
@@ -191,25 +229,51 @@ def run_state(out: str | Path) -> str:
     return "incomplete"
 
 
+def checkpoint_position(out: str | Path) -> str | None:
+    """Where a partial run's checkpoint stands, e.g. ``"t = 0.25 s"`` (collapse) or ``"deposition stage 2/3,
+    t = 0.1 s"`` (the stage's own time); None when the run directory has no readable checkpoint."""
+    ck = Path(out) / "checkpoint.h5"
+    if not ck.is_file():
+        return None
+    try:
+        from sqwarp.io.h5 import read_checkpoint_meta
+
+        meta = read_checkpoint_meta(ck)
+        if meta.get("phase") == "deposition":
+            t = float(meta["time"]) - float(meta.get("stage_t0", 0.0))
+            return f"deposition stage {int(meta['stage']) + 1}/3, t = {t:.4g} s"
+        return f"t = {float(meta['time']):.4g} s"
+    except Exception:
+        return None
+
+
+_RESUME = "--resume (resume=True from Python)"
+_OVERWRITE = "--overwrite (overwrite=True from Python)"
+
+
 def _check_out_dir(p: Path, *, resume: bool, overwrite: bool) -> str:
-    """Raise :class:`RunDirError` if ``p`` cannot be used as asked; return its :func:`run_state`."""
+    """Raise :class:`RunDirError` if ``p`` cannot be used as asked; return its :func:`run_state`. The messages name
+    the command line's flags and :func:`run`'s arguments, so they read right from either."""
     if resume and overwrite:
         raise RunDirError(
-            "--resume and --overwrite exclude each other: resume continues the run in the directory, "
+            f"{_RESUME} and {_OVERWRITE} exclude each other: resume continues the run in the directory, "
             "overwrite deletes it"
         )
     state = run_state(p)
     if resume:
         if state == "missing":
             what = "is empty" if p.exists() else "does not exist"
-            raise RunDirError(f"--resume: nothing to resume: {p} {what}; run without --resume to start the run")
+            raise RunDirError(f"resume: nothing to resume: {p} {what}; run without {_RESUME} to start the run")
         if state == "incomplete":
             raise RunDirError(
-                f"--resume: {p} has no checkpoint.h5 to resume from (the run stopped before its first checkpoint, "
-                "e.g. while its particles were generated); rerun with --overwrite"
+                f"resume: {p} has no checkpoint.h5 to resume from (the run stopped before its first checkpoint, "
+                f"e.g. while its particles were generated); rerun with {_OVERWRITE}"
             )
     elif state != "missing" and not overwrite:
-        raise RunDirError(f"output directory {p} exists and is not empty; use --resume or --overwrite")
+        raise RunDirError(
+            f"output directory {p} exists and is not empty; continue it with {_RESUME}, replace it with "
+            f"{_OVERWRITE}, or choose another output directory"
+        )
     return state
 
 
@@ -603,7 +667,13 @@ def _deposition_resume(ck_path: Path, arrays: Mapping[str, np.ndarray], meta: Ma
     if not {"x", "q", "v", "w"} <= set(arrays):
         raise RunDirError(_OTHER_VERSION.format(ck_path))
     return DepositionResume(
-        progress=DepositionProgress(**{f.name: meta[f.name] for f in fields(DepositionProgress)}),
+        # a checkpoint of a version before the insertion report holds none: its deposition started from a lattice
+        progress=DepositionProgress(
+            **(
+                {"insertion": {"method": "lattice"}}
+                | {f.name: meta[f.name] for f in fields(DepositionProgress) if f.name in meta}
+            )
+        ),
         x=arrays["x"],
         q=arrays["q"],
         v=arrays["v"],
@@ -643,7 +713,7 @@ def _deposition_hook(cfg: Config, outp: Path, sigint, t_wall0: float, wall_befor
             if abort_after is not None and last["count"] >= abort_after:
                 raise RunAborted(f"aborted after {last['count']} deposition checkpoints at t = {state.time:.6g} s")
         if sigint.requested:
-            raise RunInterrupted(outp, "deposition", state.time - point.stage_t0, point.stage + 1)
+            raise RunInterrupted(outp, "deposition", state.time - point.stage_t0, point.stage + 1, sigint.signum)
 
     return hook
 
@@ -825,9 +895,12 @@ def _prepare(
         )
     except RunInterrupted:
         raise
-    except KeyboardInterrupt:  # a second Ctrl-C, or one before the first deposition checkpoint
+    except KeyboardInterrupt as exc:  # a second Ctrl-C, or one before the first deposition checkpoint
+        import signal
+
         bar.done()
-        raise RunInterrupted(outp, "deposition") from None
+        sig = signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT
+        raise RunInterrupted(outp, "deposition", signum=sig) from None
     model, state, solver = _build_collapse(cfg, device, x, q, v, w)
     state.time = 0.0
     _remove_gate(cfg, solver)
@@ -860,6 +933,7 @@ class _Recorder:
         self.sched = _schedule(cfg)
         self.semi = p.model.semi_axes.numpy()
         self.semi_min = self.semi.min(axis=1).astype(np.float64)
+        self.expo = p.model.exponents.numpy().astype(np.float64)
         attrs = {
             "sqwarp_version": sqwarp.__version__,
             "warp_version": wp.__version__,
@@ -889,11 +963,24 @@ class _Recorder:
         """A /series sample of the current state (appended with ``append``); its touching pairs are kept."""
         p = self.p
         s, self.pairs, self.extra = _sample(p.solver, p.state, p.model, self.semi_min, self.diag0)
+        s["front"] = self._front()
         if append:
             d = p.solver.diagnostics
             self.diag0 = (d.narrow_failures, d.narrow_fallbacks)
             self.series.append(s)
         return s
+
+    def _front(self) -> float:
+        """The front of a column's flow [m]: where all particles' front-view profile changes from two layers to one
+        (:func:`sqwarp.metrics.runout_layers`, no deposit mask: detached particles lying in one layer do not count);
+        NaN for tube and explicit-particle runs, or while no bin holds two layers."""
+        if self.cfg.particles or self.cfg.sections["run"]["kind"] != "column":
+            return float("nan")
+        from sqwarp import metrics as M
+
+        state = self.p.state
+        ext = M.axis_extents(state.q.numpy().astype(np.float64), self.semi.astype(np.float64), self.expo)
+        return M.runout_layers(state.x.numpy().astype(np.float64), ext, None, self.cfg.sections["shape"]["d_eq"])
 
     def contacts(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The last sample's touching pairs and normal forces [N] (None before any sample of this session)."""
@@ -1032,7 +1119,7 @@ def _loop(cfg: Config, p: _Prepared, rec: _Recorder, bar) -> float:
                     rec.checkpoint()
                 rec.writer.close()
                 bar.done()
-                raise RunInterrupted(rec.outp, "collapse", state.time)
+                raise RunInterrupted(rec.outp, "collapse", state.time, signum=sigint.signum)
     p.stopped = p.stopped or "end_time"
     return t_solver
 
@@ -1083,6 +1170,11 @@ def _finish(cfg: Config, p: _Prepared, rec: _Recorder) -> dict:
     rec.checkpoint(p.stopped)
     metrics = _final_metrics(cfg, p.model, p.state, rec.pairs, p.E_p0, p.prep_report)
     metrics.update(energy_metrics(rec.series.values, p.E_p0, p.state.time))
+    if cfg.sections["run"]["kind"] == "column" and not cfg.particles:
+        from sqwarp.metrics import front_end_time
+
+        v = rec.series.values
+        metrics["front_end_time"] = front_end_time(v["time"], v["front"], cfg.sections["shape"]["d_eq"])
     rec.writer.write_metrics({k: v for k, v in metrics.items() if isinstance(v, (int, float))})
     rec.writer.close()
     return metrics

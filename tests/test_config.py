@@ -227,7 +227,7 @@ def test_deposition_max_time_covers_the_lattice_fall(tmp_path, capsys):
     raw = tomllib.loads((CONFIG_DIR / "study" / "tall_A3_B2.toml").read_text())
     cfg = load_config(raw)
     shape = column_shape(cfg)
-    x, _ = _generate(cfg, shape)
+    x, _, _ = _generate(cfg, shape, "cpu")
     t_land = landing_time(cfg)
     H = cfg.sections["column"]["height"]
     h = H + 0.5 * 9.81 * t_land**2  # the lattice top the check assumed

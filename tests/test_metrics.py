@@ -665,3 +665,18 @@ def test_runout_radius_closed_forms() -> None:
     semi = np.array([[3 * R_EQ, R_EQ, R_EQ], [R_EQ, R_EQ, R_EQ]])
     got = metrics.runout_radius(xe, qe, semi, np.full((2, 2), 2.0), np.array([True, False]), c)
     assert got == pytest.approx(0.09 + 3 * R_EQ, abs=1e-12)
+
+
+def test_front_end_time_by_hand():
+    """Reference: the definition, by hand, on a made-up front (d_eq = 1 mm): the front advances 10 mm by t = 0.3 s,
+    then creeps 0.5 mm until t = 0.6 s and 0.4 mm more until 1.0 s. After t = 0.3 s it advances 0.9 mm < d_eq in
+    all, after 0.2 s (front 7 mm) 3.9 mm, so the end is 0.3 s; a NaN sample (no two-layer bin) is skipped; with a
+    larger d_eq (5 mm) the end moves to the first sample within 5 mm of the furthest front (0.2 s); all NaN gives
+    NaN."""
+    from sqwarp.metrics import front_end_time
+
+    t = np.array([0.0, 0.1, 0.2, 0.3, 0.45, 0.6, 1.0])
+    f = np.array([0.0, 3.0, 7.0, 10.0, np.nan, 10.5, 10.9]) * 1e-3
+    assert front_end_time(t, f, 1e-3) == 0.3
+    assert front_end_time(t, f, 5e-3) == 0.2
+    assert np.isnan(front_end_time(t, np.full(7, np.nan), 1e-3))

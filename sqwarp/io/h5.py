@@ -133,6 +133,13 @@ RESULT_DATASETS: dict[str, DatasetDoc] = {
         "(S,)",
         "float64",
     ),
+    "series/front": DatasetDoc(
+        "m",
+        "front of the flow: where the front-view profile of all particles changes from two layers to one "
+        "(column runs; NaN elsewhere)",
+        "(S,)",
+        "float64",
+    ),
     "orientation/frame_*": DatasetDoc(
         "1", "particles per 10-degree bin of long-axis angle in the x-z plane (from +x), frame NNNNNN", "(18,)", "int64"
     ),

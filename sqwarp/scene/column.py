@@ -4,9 +4,12 @@ and gate removal.
 
 Deposition (``deposit``), as the paper does it:
 
-1. generate non-overlapping particles on a lattice left of the gate (bounding spheres apart), ``fill_factor`` x
-   as many as a random close packing (phi = 0.62) of the target column holds, with random or prescribed long-axis
-   orientation (rotation about y from the +x axis); the lattice may stand taller than the box;
+1. generate non-overlapping particles left of the gate, ``fill_factor`` x as many as a random close packing
+   (phi = 0.62) of the target column holds, with random or prescribed long-axis orientation (rotation about y
+   from the +x axis): on a lattice of bounding spheres (``deposition.insertion = "lattice"``; for elongated and
+   flat particles it stands metres taller than the box), or by random sequential insertion with the exact
+   overlap test into the column's footprint (``"random"``, :mod:`sqwarp.scene.insertion`; a packing fraction of
+   about 0.2-0.3, so the column starts a few column heights above the floor);
 2. lock rotation, set particle and wall friction to 0, settle to equilibrium;
 3. trim: delete particles whose top is above the target height ``column.height``; settle again (still locked,
    frictionless);
@@ -116,7 +119,11 @@ class DepositionProgress:
     stages: list[dict]
     """Reports of the finished stages."""
     n0: int
-    """Particles generated on the lattice (before the trim)."""
+    """Particles generated (before the trim)."""
+    insertion: dict
+    """How they were generated: ``method`` (``"lattice"`` or ``"random"``), ``top`` [m] (the highest particle
+    top), ``packing_fraction`` (over the footprint up to ``top``), and for a random insertion its counters
+    (:class:`~sqwarp.scene.insertion.Insertion`)."""
 
 
 @dataclass
@@ -251,13 +258,13 @@ def deposit(
     frictionless = replace(run_mat, friction=0.0, wall_friction=0.0)
     chunk = max(1, int(round(0.01 / cfg.sections["time"]["dt"])))
     if resume is None:
-        x, q = _generate(cfg, shape)
+        x, q, insertion = _generate(cfg, shape, device)
         zeros = np.zeros_like(x)
         model, state, solver = build_system(
             cfg, [shape] * len(x), x, q, zeros, zeros, device, material=frictionless, lock=True
         )
         point = DepositionPoint(
-            0, state.time, solver.diagnostics.narrow_failures, 0.0, [], len(x), True, model, state, solver
+            0, state.time, solver.diagnostics.narrow_failures, 0.0, [], len(x), insertion, True, model, state, solver
         )
     else:
         r = resume
@@ -321,12 +328,10 @@ def _prepared(cfg: Config, shape, point: DepositionPoint) -> Prepared:
     semi = np.tile([shape.a, shape.b, shape.c], (n, 1))
     expo = np.tile([shape.m, shape.n], (n, 1))
     H_c = float(np.max(x[:, 2] + axis_extents(q, semi, expo)[:, 2]))
-    if cfg.sections["run"]["kind"] == "tube":
-        footprint = math.pi * (0.5 * cfg.sections["tube"]["diameter"]) ** 2
-    else:
-        footprint = cfg.sections["column"]["length"] * cfg.sections["domain"]["size"][1]
+    footprint = _footprint(cfg)
     counts, edges = orientation_histogram(long_axis_angles(q, semi))
     report = {
+        "insertion": point.insertion,
         "particles_generated": point.n0,
         "particle_count": n,
         "column_top": H_c,
@@ -338,8 +343,17 @@ def _prepared(cfg: Config, shape, point: DepositionPoint) -> Prepared:
     return Prepared(x=x, q=q, v=v, w=w, report=report)
 
 
-def _generate(cfg: Config, shape) -> tuple[np.ndarray, np.ndarray]:
-    """Step 1 of the module docstring: the lattice particles' positions and quaternions (host, float64)."""
+def _footprint(cfg: Config) -> float:
+    """Area [m^2] of the column's (or the tube's) cross-section."""
+    if cfg.sections["run"]["kind"] == "tube":
+        return math.pi * (0.5 * cfg.sections["tube"]["diameter"]) ** 2
+    return cfg.sections["column"]["length"] * cfg.sections["domain"]["size"][1]
+
+
+def _generate(cfg: Config, shape, device: str) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Step 1 of the module docstring: the generated particles' positions and quaternions (host, float64) and the
+    insertion report (:attr:`DepositionProgress.insertion`)."""
+    from sqwarp.metrics import axis_extents
     from sqwarp.scene.packing import lattice_pack
 
     Lx, Ly, _ = cfg.sections["domain"]["size"]
@@ -347,6 +361,19 @@ def _generate(cfg: Config, shape) -> tuple[np.ndarray, np.ndarray]:
     tube = cfg.sections["run"]["kind"] == "tube"
     orient = "random" if tube else cfg.sections["column"]["orientation"]
     lo, hi, n_target = lattice_region(cfg, shape)
+    if cfg.sections["deposition"]["insertion"] == "random":
+        from sqwarp.scene.insertion import random_insertion
+        from sqwarp.scene.lattice import generated_top, insertion_region
+
+        ins = random_insertion(
+            shape, n_target, insertion_region(cfg, shape), rng=rng, orientation=orient, device=device
+        )
+        if ins.report["top"] > generated_top(cfg):  # the bound check_deposition checked max_time against
+            raise RuntimeError(
+                f"the random insertion reached {ins.report['top']:.3g} m, above the {generated_top(cfg):.3g} m "
+                "that deposition.max_time was checked against"
+            )
+        return ins.x, ins.q, ins.report
     x, q = lattice_pack(shape, lo, hi, rng=rng, orientation=orient, spacing_factor=lattice_spacing(cfg), jitter=0.3)
     if tube:
         # keep the lattice sites whose bounding sphere lies inside the tube
@@ -354,4 +381,18 @@ def _generate(cfg: Config, shape) -> tuple[np.ndarray, np.ndarray]:
         r = np.hypot(x[:, 0] - 0.5 * Lx, x[:, 1] - 0.5 * Ly)
         inside = r + shape.bounding_radius <= Rt
         x, q = x[inside], q[inside]
-    return x[:n_target], q[:n_target]
+    x, q = x[:n_target], q[:n_target]
+    n = len(x)
+    top = float(
+        np.max(
+            x[:, 2]
+            + axis_extents(q, np.tile([shape.a, shape.b, shape.c], (n, 1)), np.tile([shape.m, shape.n], (n, 1)))[:, 2]
+        )
+    )
+    report = {
+        "method": "lattice",
+        "count": n,
+        "top": top,
+        "packing_fraction": n * shape.volume / (_footprint(cfg) * top),
+    }
+    return x, q, report

@@ -1,7 +1,8 @@
 # SPDX-License-Identifier: Apache-2.0
-"""The lattice that a column's deposition starts from, sized from the config alone (NumPy, no Warp at import, so
-``sqwarp study`` can check every case before anything runs): its region, and the time its top takes to fall to
-the target height (:func:`check_deposition`)."""
+"""Where a column's deposition starts, sized from the config alone (NumPy, no Warp at import, so ``sqwarp study``
+can check every case before anything runs): the particle count, the region the lattice fills or the random
+insertion starts from (``deposition.insertion``), and the time the generated column's top takes to fall to the
+target height (:func:`check_deposition`)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,12 @@ if TYPE_CHECKING:
 
 PHI_RCP = 0.62
 """Packing fraction used to size the generated lattice (about random close packing)."""
+RANDOM_PACKING_START = 0.35
+"""Packing fraction of the region a random insertion starts from (above what random sequential addition reaches
+for any of the study's shapes, about 0.19-0.3: the region grows until the particles fit)."""
+RANDOM_PACKING_MIN = 0.15
+"""Lowest packing fraction assumed for a random insertion when bounding its top up front (:func:`landing_time`);
+random sequential addition of the study's shapes stops growing its region at 0.19-0.3."""
 TUBE_SPACING = 1.03
 """Lattice spacing / bounding diameter of a tube run's lattice (a column's is ``column.spacing_factor``)."""
 
@@ -58,6 +65,33 @@ def lattice_region(cfg: Config, shape: Superquadric) -> tuple[tuple, tuple, int]
     return lo, (hi[0], hi[1], top), n_target
 
 
+def insertion_region(cfg: Config, shape: Superquadric, packing: float = RANDOM_PACKING_START):
+    """The :class:`~sqwarp.scene.insertion.InsertionRegion` a random insertion of the run's ``n_target`` particles
+    (:func:`lattice_region`) starts from: the column's footprint (or the tube's disc) up to the height at which
+    they fill it at ``packing``."""
+    from sqwarp.scene.insertion import InsertionRegion, insertion_height
+
+    Lx, Ly, _ = cfg.sections["domain"]["size"]
+    _, _, n_target = lattice_region(cfg, shape)
+    if cfg.sections["run"]["kind"] == "tube":
+        Rt = 0.5 * cfg.sections["tube"]["diameter"]
+        h = insertion_height(n_target, shape, math.pi * Rt**2, packing)
+        lo, hi = (0.5 * Lx - Rt, 0.5 * Ly - Rt, 0.0), (0.5 * Lx + Rt, 0.5 * Ly + Rt, h)
+        return InsertionRegion(lo, hi, radius=Rt, centre=(0.5 * Lx, 0.5 * Ly))
+    L = cfg.sections["column"]["length"]
+    return InsertionRegion((0.0, 0.0, 0.0), (L, Ly, insertion_height(n_target, shape, L * Ly, packing)))
+
+
+def generated_top(cfg: Config) -> float:
+    """Height [m] of the region the deposition's particles are generated in, at most: the lattice region's top
+    (:func:`lattice_region`), or for a random insertion the height at which the particles fill the column's
+    footprint at :data:`RANDOM_PACKING_MIN`."""
+    shape = column_shape(cfg)
+    if cfg.sections["deposition"]["insertion"] == "random":
+        return insertion_region(cfg, shape, RANDOM_PACKING_MIN).hi[2]
+    return lattice_region(cfg, shape)[1][2]
+
+
 def landing_time(cfg: Config) -> float:
     """Free-fall time [s] from the top of the deposition's lattice down to the target height, sqrt(2 (z_top - H) /
     |g|) (``z_top``: the top of the region the lattice fills, at or a few lattice spacings above its highest
@@ -66,12 +100,11 @@ def landing_time(cfg: Config) -> float:
     that are still falling and the column ends up lower than H. Tall columns of particles whose bounding sphere is
     much larger than the particle (elongated, flat) start from lattices metres tall: A3-B2 at H = 0.18 m needs
     0.75 s."""
-    shape = column_shape(cfg)
-    _, hi, _ = lattice_region(cfg, shape)
+    top = generated_top(cfg)
     tube = cfg.sections["run"]["kind"] == "tube"
     height = cfg.sections["tube" if tube else "column"]["height"]
     g = math.sqrt(sum(c * c for c in cfg.sections["domain"]["gravity"]))
-    return math.sqrt(2.0 * max(hi[2] - height, 0.0) / g) if g > 0.0 else math.inf
+    return math.sqrt(2.0 * max(top - height, 0.0) / g) if g > 0.0 else math.inf
 
 
 def check_deposition(cfg: Config) -> None:
@@ -85,11 +118,14 @@ def check_deposition(cfg: Config) -> None:
     dep = cfg.sections["deposition"]
     need = landing_time(cfg)
     if dep["max_time"] < need:
-        _, hi, _ = lattice_region(cfg, column_shape(cfg))
+        what = (
+            "the generated lattice stands {:.3g} m tall (bounding spheres apart)"
+            if dep["insertion"] == "lattice"
+            else "the randomly inserted column may stand {:.3g} m tall"
+        ).format(generated_top(cfg))
         raise ConfigError(
             "deposition.max_time",
-            f"{dep['max_time']:g} s is too short for this column: the generated lattice stands {hi[2]:.3g} m tall "
-            f"(bounding spheres apart), its top needs {need:.3g} s to fall to the target height, and the first "
-            "settling stage would trim particles still falling; use a longer time (the shipped tall A3-B2 "
-            "columns use the fall plus 0.45 s)",
+            f"{dep['max_time']:g} s is too short for this column: {what}, its top needs {need:.3g} s to fall to "
+            "the target height, and the first settling stage would trim particles still falling; use a longer "
+            "time (the shipped tall A3-B2 columns use the fall plus 0.45 s)",
         )
