@@ -3,7 +3,8 @@
 
 Exit status: 0 on success, 2 on bad input (invalid config, non-empty output directory, unknown device; with
 ``--resume``: nothing to resume, a config other than the run's own, ``--overwrite`` too), 1 when the simulation
-failed (non-finite state; the last checkpoint is kept), 130 when interrupted (Ctrl-C). ``--resume`` of a
+failed (non-finite state; the last checkpoint is kept), 130 when interrupted (Ctrl-C), 143 when stopped by
+SIGTERM (``kill``, ``timeout``, a batch scheduler), which is handled like Ctrl-C. ``--resume`` of a
 finished run prints its result and exits 0 without changing anything (``demo --resume`` renders its PNGs only if
 it has none).
 
@@ -11,7 +12,7 @@ Ctrl-C during ``run``/``demo``: the run stops at the end of the current block of
 the deposition), writes a checkpoint of that state and prints the command that resumes it (exactly); a second
 Ctrl-C stops at once, keeping the last periodic checkpoint. Only while the particles are generated is there no
 checkpoint yet: the message says so, and the run must be started again (``--overwrite``). Exit status 130 either
-way, without a traceback.
+way (143 for SIGTERM), without a traceback.
 
 Warp's banner, module-load lines and, on a machine without an NVIDIA driver, its "could not find or load the
 NVIDIA CUDA driver" line are not shown (:mod:`sqwarp._warp`); ``SQWARP_WARP_VERBOSE=1`` shows them.
@@ -76,10 +77,16 @@ def main(argv: list[str] | None = None) -> int:
 
     # Warp's start-up banner and module-load lines are noise on the command line (SQWARP_WARP_VERBOSE=1 keeps them)
     quiet_warp()
+    import signal
+    import threading
+
     from sqwarp.config import ConfigError
     from sqwarp.render import RenderError
-    from sqwarp.runner import RunDirError
+    from sqwarp.runner import RunDirError, exit_status, raise_on_sigterm
 
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        # SIGTERM (kill, timeout, batch schedulers) stops a run or a study the way Ctrl-C does: checkpoint, exit 143
+        signal.signal(signal.SIGTERM, raise_on_sigterm)
     try:
         if args.command == "study":
             from sqwarp.study import study_main
@@ -154,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command in ("study", "report"):
             raise
         print(_interrupted_message(args, exc), file=sys.stderr)
-        return 130
+        return exit_status(exc)
 
 
 def _rerun_command(args: argparse.Namespace, out: Path, flag: str) -> str:
@@ -167,7 +174,7 @@ def _rerun_command(args: argparse.Namespace, out: Path, flag: str) -> str:
 
 def _interrupted_message(args: argparse.Namespace, exc: KeyboardInterrupt) -> str:
     """The one line printed on Ctrl-C: where the run stopped and the command that continues it."""
-    from sqwarp.runner import RunInterrupted, run_state
+    from sqwarp.runner import RunInterrupted, checkpoint_position, run_state
 
     if args.command == "render":
         return "\nsqwarp: interrupted"
@@ -193,15 +200,8 @@ def _interrupted_message(args: argparse.Namespace, exc: KeyboardInterrupt) -> st
             return "\nsqwarp: interrupted"
     state = run_state(out)
     if state == "partial":
-        try:
-            from sqwarp.io.h5 import read_checkpoint_meta
-
-            meta = read_checkpoint_meta(out / "checkpoint.h5")
-            stage = f"deposition stage {int(meta['stage']) + 1}/3, " if meta.get("phase") == "deposition" else ""
-            t = float(meta["time"]) - float(meta.get("stage_t0", 0.0))  # deposition: the stage's time
-            at = f" ({stage}t = {t:.4g} s)"
-        except Exception:
-            at = ""
+        pos = checkpoint_position(out)
+        at = f" ({pos})" if pos else ""
         return (
             f"\nsqwarp: interrupted; the last checkpoint{at} is kept; resume with: "
             f"{_rerun_command(args, out, '--resume')}"

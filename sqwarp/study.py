@@ -13,6 +13,7 @@ A study file names a base config and its cases::
 
     [[group]]                        # one group of cases: the product of its `vary` lists
     name = "{size}_A{A}_B{B}"        # case-name template (optional; default: the varying values joined by _)
+    seeds = [1, 2, 3, 4, 5]          # optional: this group's cases run these seeds instead of the study's
     [group.set]
     "column.orientation" = "random"
     [group.vary]
@@ -71,7 +72,7 @@ ALIASES = {
     "column.height": "H",
 }
 STUDY_KEYS = {"name", "base", "seeds"}
-GROUP_KEYS = {"name", "set", "vary"}
+GROUP_KEYS = {"name", "set", "vary", "seeds"}
 
 
 class StudyError(ValueError):
@@ -90,6 +91,7 @@ class Case:
     name: str
     overrides: Mapping[str, Any]
     group: str
+    seeds: tuple[int, ...] | None = None  # the group's own seeds (None: the study's)
 
 
 @dataclass(frozen=True)
@@ -134,7 +136,7 @@ class Study:
         """Every (case, seed) run, in study order."""
         out = []
         for c in self.cases:
-            for s in self.seeds:
+            for s in c.seeds or self.seeds:
                 cfg = apply_overrides(self.base, {**c.overrides, "run.name": c.name, "run.seed": s})
                 out.append(
                     Task(
@@ -179,6 +181,15 @@ def _check_dotted(where: str, key: Any) -> str:
     return key
 
 
+def _seed_list(where: str, seeds: Any) -> tuple[int, ...]:
+    """``seeds`` checked: a non-empty list of distinct non-negative integers (StudyError naming ``where``)."""
+    if not isinstance(seeds, list) or not seeds or any(isinstance(s, bool) or not isinstance(s, int) for s in seeds):
+        raise StudyError(f"{where}: expected a non-empty list of integers, got {seeds!r}")
+    if len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise StudyError(f"{where}: {seeds!r} must be distinct non-negative integers")
+    return tuple(seeds)
+
+
 def _group_cases(k: int, g: Mapping[str, Any], common: Mapping[str, Any]) -> list[Case]:
     """The cases of ``[[group]]`` number ``k``: the product of its ``vary`` entries, on top of ``set``."""
     where = f"group[{k}]"
@@ -187,6 +198,7 @@ def _group_cases(k: int, g: Mapping[str, Any], common: Mapping[str, Any]) -> lis
     for key in g:
         if key not in GROUP_KEYS:
             raise StudyError(f"{where}.{key}: unknown key; allowed: {', '.join(sorted(GROUP_KEYS))}")
+    seeds = _seed_list(f"{where}.seeds", g["seeds"]) if "seeds" in g else None
     fixed = dict(common)
     for key, v in dict(g.get("set", {})).items():
         fixed[_check_dotted(f"{where}.set", key)] = v
@@ -234,7 +246,7 @@ def _group_cases(k: int, g: Mapping[str, Any], common: Mapping[str, Any]) -> lis
             name = "_".join(_fmt(f[next(iter(f))]) for _, f in combo) or label
         if not name or "/" in name or name.startswith("."):
             raise StudyError(f"{where}: case name {name!r} cannot name a directory")
-        cases.append(Case(name=name, overrides=ov, group=label))
+        cases.append(Case(name=name, overrides=ov, group=label, seeds=seeds))
     return cases
 
 
@@ -266,11 +278,7 @@ def load_study(path: str | os.PathLike, out: str | os.PathLike) -> Study:
     for key in st:
         if key not in STUDY_KEYS:
             raise StudyError(f"study.{key}: unknown key; allowed: {', '.join(sorted(STUDY_KEYS))}")
-    seeds = st.get("seeds", [0])
-    if not isinstance(seeds, list) or not seeds or any(isinstance(s, bool) or not isinstance(s, int) for s in seeds):
-        raise StudyError(f"study.seeds: expected a non-empty list of integers, got {seeds!r}")
-    if len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise StudyError(f"study.seeds: {seeds!r} must be distinct non-negative integers")
+    seeds = list(_seed_list("study.seeds", st.get("seeds", [0])))
     base: dict[str, Any] = {}
     if "base" in st:
         base = _read_toml((p.parent / str(st["base"])).resolve(), "study.base: no such config file")
@@ -281,9 +289,9 @@ def load_study(path: str | os.PathLike, out: str | os.PathLike) -> Study:
     cases: dict[str, Case] = {}
     for k, g in enumerate(groups):
         for c in _group_cases(k, g, common):
-            if c.name in cases and dict(cases[c.name].overrides) != dict(c.overrides):
+            if c.name in cases and (dict(cases[c.name].overrides), cases[c.name].seeds) != (dict(c.overrides), c.seeds):
                 raise StudyError(
-                    f"case {c.name}: named twice with different overrides ({c.group}, {cases[c.name].group})"
+                    f"case {c.name}: named twice with different overrides or seeds ({c.group}, {cases[c.name].group})"
                 )
             cases.setdefault(c.name, c)
     study = Study(
@@ -345,11 +353,30 @@ def _child_dies_with_parent() -> None:  # pragma: no cover - runs in the child b
         pass
 
 
-def _die_by_sigint(signum: int, frame: Any) -> None:  # pragma: no cover - ends the process
-    """SIGINT handler while the study waits for its workers: end the process by SIGINT at once."""
+# the worker processes running now (their own process groups: a signal reaches them only through the study)
+_LIVE: set[subprocess.Popen] = set()
+_LIVE_LOCK = threading.Lock()
+
+
+def forward_signal(signum: int) -> int:
+    """Send ``signum`` to every running worker process of this study; returns how many got it."""
+    with _LIVE_LOCK:
+        procs = list(_LIVE)
+    for proc in procs:
+        try:
+            proc.send_signal(signum)
+        except (ProcessLookupError, OSError):
+            pass
+    return len(procs)
+
+
+def _die_by_signal(signum: int, frame: Any) -> None:  # pragma: no cover - ends the process
+    """Handler of a second SIGINT or SIGTERM while the study waits for its workers: pass it on (the workers stop at
+    once, keeping their last checkpoint) and end the process by that signal."""
+    forward_signal(signum)
     sys.stderr.flush()
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    os.kill(os.getpid(), signal.SIGINT)
+    signal.signal(signum, signal.SIG_DFL)
+    os.kill(os.getpid(), signum)
 
 
 def _run_worker(task: Task, *, resume: bool, env: Mapping[str, str] | None, log) -> tuple[int, str]:
@@ -363,13 +390,22 @@ def _run_worker(task: Task, *, resume: bool, env: Mapping[str, str] | None, log)
     log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} {'resume' if resume else 'start'} {task.label}\n")
     log.flush()
     pre = _child_dies_with_parent if sys.platform.startswith("linux") else None
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=full_env, preexec_fn=pre)
+    # its own session: a Ctrl-C at the terminal (or timeout's signal to the study's process group) reaches the
+    # study alone, which passes it on once (forward_signal), so a worker never sees one Ctrl-C as two
+    proc = subprocess.Popen(
+        cmd, stdout=log, stderr=subprocess.STDOUT, env=full_env, preexec_fn=pre, start_new_session=True
+    )
+    with _LIVE_LOCK:
+        _LIVE.add(proc)
     try:
         rc = proc.wait()
     except BaseException:
         proc.kill()
         proc.wait()
         raise
+    finally:
+        with _LIVE_LOCK:
+            _LIVE.discard(proc)
     log.flush()
     return rc, _tail(task.log)
 
@@ -441,13 +477,20 @@ def execute_task(task: Mapping[str, Any] | Task, env: Mapping[str, str] | None =
 def worker_main(spec_path: str) -> int:
     """Entry of a worker process: run one task (JSON file written by :func:`_run_worker`). Exit 0 on success."""
     from sqwarp._warp import init_warp
-    from sqwarp.runner import run
+    from sqwarp.runner import exit_status, raise_on_sigterm, run
 
+    signal.signal(signal.SIGTERM, raise_on_sigterm)  # the study passes SIGTERM on: checkpoint and stop, as Ctrl-C
     spec = json.loads(Path(spec_path).read_text())
-    init_warp(spec["device"] or None)  # quiet, and no CUDA-driver warning in the logs of CPU workers
     print(f"worker pid {os.getpid()}: {spec['case']} seed {spec['seed']} -> {spec['out']}", flush=True)
     try:
+        init_warp(spec["device"] or None)  # quiet, and no CUDA-driver warning in the logs of CPU workers
         res = run(spec["config"], out=spec["out"], device=spec["device"] or None, resume=spec["resume"], progress=False)
+    except KeyboardInterrupt as exc:  # the study passed on a Ctrl-C or SIGTERM: one line, not a traceback
+        from sqwarp.runner import checkpoint_position
+
+        at = checkpoint_position(spec["out"])
+        print(f"interrupted; {f'checkpoint at {at}, resumable' if at else 'no checkpoint yet'}", flush=True)
+        return exit_status(exc)
     except Exception as exc:  # reported to the study through the exit status and the log
         import traceback
 
@@ -539,23 +582,31 @@ class LocalExecutor:
             # long (a CPU settling chunk can take minutes). A second Ctrl-C (which the workers also get: they stop
             # at once) ends the wait; each run then resumes from its last checkpoint
             _STOPPING.set()
+            from sqwarp.runner import Terminated
+
+            signum = signal.SIGTERM if isinstance(sys.exc_info()[1], Terminated) else signal.SIGINT
+            # the workers run in their own sessions: pass the signal on, and each finishes its block and writes a
+            # checkpoint; wait for that, however long (a CPU settling chunk can take minutes)
+            forward_signal(signum)
             running = sum(live)
-            previous = None
+            previous = {}
             if running and threading.current_thread() is threading.main_thread():
-                # the second Ctrl-C ends the study at once, the way an unhandled Ctrl-C does (killed by SIGINT; a
-                # shell reports 130), rather than as an exception that unwinds through the study's cleanup: the
-                # workers (stopped or not) die with it (PR_SET_PDEATHSIG) and the next run rewrites the tables
-                previous = signal.signal(signal.SIGINT, _die_by_sigint)
+                # a second Ctrl-C or SIGTERM is passed on too (the workers stop at once, keeping their last
+                # checkpoint) and ends the study at once, the way an unhandled one does (killed by that signal; a
+                # shell reports 130 or 143), rather than as an exception that unwinds through the study's cleanup;
+                # the next run rewrites the tables
+                previous = {sig: signal.signal(sig, _die_by_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
             if running:
+                what = "SIGTERM; " if signum == signal.SIGTERM else ""
                 sys.stderr.write(
-                    f"\nstudy: stopping: waiting for {running} running case{'s' if running > 1 else ''} to write "
-                    "a checkpoint (Ctrl-C again to stop at once)\n"
+                    f"\nstudy: {what}stopping: waiting for {running} running case{'s' if running > 1 else ''} to "
+                    "write a checkpoint (Ctrl-C again to stop at once)\n"
                 )
                 sys.stderr.flush()
-            while not all_ended.wait(0.5):  # a second Ctrl-C ends the process in _die_by_sigint
+            while not all_ended.wait(0.5):  # a second signal ends the process in _die_by_signal
                 pass
-            if previous is not None:
-                signal.signal(signal.SIGINT, previous)  # a caller from Python gets its own Ctrl-C back
+            for sig, prev in previous.items():
+                signal.signal(sig, prev)  # a caller from Python gets its own handlers back
             raise
 
 
@@ -641,7 +692,13 @@ def _row(study: Study, t: Task) -> dict[str, Any]:
         )
     info = json.loads(failed.read_text()) if failed.exists() else {}
     if not summ.exists():
-        row.update(status="failed" if info else "pending", error=info.get("error", "not run"))
+        from sqwarp.runner import checkpoint_position, run_state
+
+        if run_state(t.out) == "partial" and not info:
+            at = checkpoint_position(t.out)
+            row.update(status="interrupted", error=f"interrupted at {at}, resumable" if at else "resumable")
+        else:
+            row.update(status="failed" if info else "pending", error=info.get("error", "not run"))
     row["attempts"] = info.get("attempts")
     return row
 
@@ -753,7 +810,8 @@ class _Reporter:
 
 @dataclass
 class StudyResult:
-    """What :func:`run_study` returns: the table rows, the aggregated rows and the count of failed runs."""
+    """What :func:`run_study` returns: the table rows, the aggregated rows and the count of the runs asked for
+    (``only``, ``seeds``) that did not finish."""
 
     out: Path
     rows: list[dict[str, Any]]
@@ -781,17 +839,21 @@ def run_study(
     executor: LocalExecutor | DaskExecutor | None = None,
     progress: bool = True,
     only: Iterable[str] | None = None,
+    seeds: Iterable[int] | None = None,
     tables_only: bool = False,
 ) -> StudyResult:
     """Run (or continue) a study: validate everything, then run every unfinished case and seed, then write the
-    tables. ``only``: case names to run (the others keep their state and rows); ``tables_only``: run nothing, only
-    rewrite the tables from the run directories as they are (e.g. after copying in runs made elsewhere). Raises
-    StudyError on bad input before anything is written."""
+    tables. ``only``: case names to run, ``seeds``: seeds to run (the others keep their state and rows);
+    ``tables_only``: run nothing, only rewrite the tables from the run directories as they are (e.g. after copying
+    in runs made elsewhere). Raises StudyError on bad input before anything is written."""
     study = load_study(study_file, out)
     check_study_dir(study)
     names = set(only) if only is not None else None
     if names is not None and (unknown := names - {c.name for c in study.cases}):
         raise StudyError(f"--only: no such case: {', '.join(sorted(unknown))}")
+    wanted = set(seeds) if seeds is not None else None
+    if wanted is not None and (unknown := wanted - {t.seed for t in study.tasks()}):
+        raise StudyError(f"--seeds: no case of the study has seed {', '.join(map(str, sorted(unknown)))}")
     if tables_only:  # no run, no lock: the tables are a function of the run directories
         rows, agg = write_tables(study)
         return StudyResult(out=study.out, rows=rows, aggregate=agg, failed=sum(r["status"] != "done" for r in rows))
@@ -800,12 +862,14 @@ def run_study(
     lock = _lock(study.out)
     try:
         (study.out / "study.toml").write_text(study.source)
-        tasks = [t for t in study.tasks() if names is None or t.case in names]
+        tasks = [
+            t for t in study.tasks() if (names is None or t.case in names) and (wanted is None or t.seed in wanted)
+        ]
         rep = _Reporter(len(tasks), progress)
         if progress:
             sys.stderr.write(
-                f"study {study.name}: {len(study.cases)} cases x {len(study.seeds)} seeds, "
-                f"{len(tasks)} runs on {executor.description} -> {study.out}\n"
+                f"study {study.name}: {len(study.cases)} cases, {len(study.tasks())} runs; "
+                f"{len(tasks)} to run on {executor.description} -> {study.out}\n"
             )
         by_key = {(t.case, t.seed): t for t in tasks}
         _STOPPING.clear()
@@ -818,7 +882,9 @@ def run_study(
         rows, agg = write_tables(study)
     finally:
         lock.close()
-    return StudyResult(out=study.out, rows=rows, aggregate=agg, failed=sum(r["status"] != "done" for r in rows))
+    asked = {(t.case, t.seed) for t in tasks}  # --only / --seeds: the runs not asked for do not count
+    failed = sum(r["status"] != "done" for r in rows if (r["case"], r["seed"]) in asked)
+    return StudyResult(out=study.out, rows=rows, aggregate=agg, failed=failed)
 
 
 # ---------------------------------------------------------------------------------------------------------- CLI
@@ -833,6 +899,7 @@ def add_study_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--per-gpu", type=int, default=1, help="local workers sharing one GPU (default 1)")
     p.add_argument("--workers", type=int, default=None, help="local CPU workers (default: the number of cores)")
     p.add_argument("--only", nargs="+", default=None, help="run only these cases")
+    p.add_argument("--seeds", nargs="+", type=int, default=None, help="run only these seeds")
     p.add_argument(
         "--tables-only", action="store_true", help="run nothing: rewrite the tables from the run directories"
     )
@@ -848,13 +915,17 @@ def study_main(args: argparse.Namespace) -> int:
             res = run_study(args.study_file, args.out, tables_only=True)
         else:
             ex = DaskExecutor(args.dask) if args.dask else LocalExecutor(args.device, args.per_gpu, args.workers)
-            res = run_study(args.study_file, args.out, executor=ex, progress=not args.quiet, only=args.only)
+            res = run_study(
+                args.study_file, args.out, executor=ex, progress=not args.quiet, only=args.only, seeds=args.seeds
+            )
     except StudyError as exc:
         print(f"sqwarp: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        from sqwarp.runner import exit_status
+
         print(f"\nsqwarp: study interrupted; run the same command again to continue ({args.out})", file=sys.stderr)
-        return 130
+        return exit_status(exc)
     done = sum(r["status"] == "done" for r in res.rows)
     failed = sum(r["status"] == "failed" for r in res.rows)
     print(f"{done}/{len(res.rows)} runs done, {failed} failed: {res.out / 'study.csv'}, {res.out / 'study.json'}")

@@ -139,6 +139,33 @@ def test_warp_start_up_is_silent_on_cpu():
         assert "Warp CUDA warning" in v.stderr
 
 
+def test_library_use_is_quiet_and_can_be_made_verbose():
+    """From Python (no CLI, no init_warp): the README's first lines, a support-point query (a kernel launch on the
+    CPU, Warp initialised and a module built on first use), print none of Warp's banner or module-load lines;
+    ``sqwarp.warp_messages(True)`` before the first kernel brings the banner and the load line back. Reference:
+    Warp's own output in a fresh process, where "Warp <version> initialized" and "Module ..." are its info lines
+    (the native CUDA-driver warning of a machine without a driver is not one of them: it is dropped from the
+    output compared)."""
+    code = (
+        "import sqwarp\n{pre}from sqwarp.shapes import Superquadric\n"
+        "print(Superquadric.from_aspect(3.0, 2.0, 3.17e-3).support([0, 0, -1]))\n"
+    )
+
+    def lines(pre: str) -> list[str]:
+        r = subprocess.run(
+            [sys.executable, "-c", code.format(pre=pre)], capture_output=True, text=True, env=_env(), timeout=300
+        )
+        assert r.returncode == 0, r.stderr[-2000:]
+        out = _lines(r.stdout + "\n" + r.stderr)
+        return [ln for ln in out if "CUDA driver" not in ln]
+
+    quiet = lines("")
+    assert len(quiet) == 1 and quiet[0].startswith("["), quiet  # the support point alone
+    loud = lines("sqwarp.warp_messages(True)\n")
+    assert any(ln.startswith("Warp ") and "initialized" in ln for ln in loud), loud
+    assert any(ln.startswith("Module ") for ln in loud), loud
+
+
 class _Cli:
     """``sqwarp`` in a subprocess whose stderr is read as it comes (the progress line has no newlines)."""
 
@@ -167,13 +194,13 @@ class _Cli:
     def err(self) -> str:
         return b"".join(self._err).decode(errors="replace")
 
-    def interrupt_when(self, marker: str, timeout: float = 120.0) -> None:
+    def interrupt_when(self, marker: str, timeout: float = 120.0, sig: int = signal.SIGINT) -> None:
         t_end = time.time() + timeout
         while marker not in self.err:
             assert self.proc.poll() is None, f"ended before {marker!r}:\n{self.err[-2000:]}"
             assert time.time() < t_end, f"no {marker!r} in {timeout} s"
             time.sleep(0.01)
-        self.proc.send_signal(signal.SIGINT)
+        self.proc.send_signal(sig)
 
     def wait(self) -> tuple[int, str, str]:
         out = self.proc.stdout.read().decode()
@@ -191,8 +218,10 @@ def _short_tiny() -> dict:
     return cfg
 
 
-def test_ctrl_c_in_collapse_checkpoints_and_resumes_bitwise(tmp_path):
-    """SIGINT to ``sqwarp run`` once the collapse loop reports progress: exit 130, one line with the checkpoint's
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_ctrl_c_in_collapse_checkpoints_and_resumes_bitwise(tmp_path, sig):
+    """SIGINT (Ctrl-C) or SIGTERM (``kill``, ``timeout``, a batch scheduler) to ``sqwarp run`` once the collapse
+    loop reports progress: exit 130 (SIGINT) or 143 (SIGTERM), one line with the checkpoint's
     time and the resume command, no traceback, no line starting with "Warp", each phase announced exactly once;
     then the printed ``--resume`` completes, its summary says resumed, and every /series and /frames dataset of
     result.h5 equals, bitwise, that of the same config run uninterrupted. Reference: that uninterrupted run (in
@@ -207,10 +236,10 @@ def test_ctrl_c_in_collapse_checkpoints_and_resumes_bitwise(tmp_path):
     path.write_text(dumps_toml(cfg))
     out = tmp_path / "cut"
     cli = _Cli(["run", str(path), "--out", str(out), "--device", "cpu"], cwd=tmp_path)
-    cli.interrupt_when("[collapse] [")  # the status line of the collapse loop: the checkpointing handler is on
+    cli.interrupt_when("[collapse] [", sig=sig)  # the status line of the collapse loop: the handler is on
     rc, stdout, err = cli.wait()
     lines = _lines(stdout + "\n" + err)
-    assert rc == 130, err[-3000:]
+    assert rc == 128 + sig, err[-3000:]
     assert "Traceback" not in err
     assert not [ln for ln in lines if ln.startswith("Warp")], lines
     msg = [ln for ln in lines if ln.startswith("sqwarp: interrupted")]

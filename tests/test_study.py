@@ -48,15 +48,24 @@ def _write_study(tmp: Path, body: str, base: dict | None = None) -> Path:
 def test_jin2025_expands_to_the_papers_24_cases():
     """The shipped study file against the paper's case list (Jin, Ye & Sun 2025: A in {1/3, 1/2, 1, 2, 3} at B = 2,
     B in {2, 3, 4, 5} at A = 1, theta in {0, 45, 90, 135} at A3-B2, each short and tall): exactly those 24 cases,
-    A1-B2 once although two series name it, 3 seeds each, every config valid; the tall and short columns differ in
-    column.height as the paper's (0.06 and 0.18 m)."""
+    A1-B2 once although two series name it, every config valid; the tall and short columns differ in column.height
+    as the paper's (0.06 and 0.18 m). Seeds: 3, and 5 for the short cases whose verdicts changed between two sets
+    of seeds (the A series, B4 and B5, the orientation series); the elongated and flat random columns are inserted at
+    random, the others from the lattice."""
     s = load_study(ROOT / "configs/study/jin2025.toml", "/nonexistent/study")
     names = [c.name for c in s.cases]
     want = {f"{h}_A{a}_B2" for h in ("short", "tall") for a in ("0.333", "0.5", "1", "2", "3")}
     want |= {f"{h}_A1_B{b}" for h in ("short", "tall") for b in (3, 4, 5)}
     want |= {f"{h}_A3_B2_theta{t}" for h in ("short", "tall") for t in (0, 45, 90, 135)}
     assert len(names) == len(set(names)) == 24 and set(names) == want
-    assert s.seeds == [1, 2, 3] and len(s.tasks()) == 72
+    five = {f"short_A{a}_B2" for a in ("0.333", "0.5", "2", "3")} | {"short_A1_B4", "short_A1_B5"}
+    five |= {f"short_A3_B2_theta{t}" for t in (0, 45, 90, 135)}
+    assert s.seeds == [1, 2, 3] and {c.name: c.seeds or (1, 2, 3) for c in s.cases} == {
+        n: (1, 2, 3, 4, 5) if n in five else (1, 2, 3) for n in names
+    }
+    assert len(s.tasks()) == 3 * 24 + 2 * len(five)
+    random = {f"{h}_A{a}_B2" for h in ("short", "tall") for a in ("0.333", "0.5", "2", "3")}
+    assert {c.name for c in s.cases if c.overrides.get("deposition.insertion") == "random"} == random
     by = {c.name: c.overrides for c in s.cases}
     assert by["tall_A0.333_B2"]["column.height"] == 0.18 and by["short_A0.333_B2"]["column.height"] == 0.06
     assert by["tall_A0.333_B2"]["shape.aspect_ratio"] == pytest.approx(1.0 / 3.0, rel=1e-15)
@@ -65,6 +74,49 @@ def test_jin2025_expands_to_the_papers_24_cases():
     assert not Path("/nonexistent/study").exists()  # loading validates, it writes nothing
     m = load_study(ROOT / "configs/study/man2021.toml", "/nonexistent/study")
     assert [c.name for c in m.cases] == ["man2021_cubes_tube"] and len(m.tasks()) == 3
+
+
+def test_group_seeds_and_seed_selection(tmp_path):
+    """A group's own ``seeds`` replace the study's for its cases (reference: the study file, exactly), bad group
+    seeds are refused naming ``group[k].seeds``, and ``run_study(seeds=...)`` (``sqwarp study --seeds``) runs only
+    the asked seeds of the asked cases: it reports no failure for the runs it was not asked for, whose rows stay
+    pending, and refuses a seed no case has."""
+    body = (
+        'seeds = [1]\n[[group]]\nname = "a{friction}"\nseeds = [2, 3]\n[group.vary]\n"material.friction" = [0.5]\n'
+        '[[group]]\nname = "b{friction}"\n[group.vary]\n"material.friction" = [0.4]\n'
+    )
+    p = _write_study(tmp_path, body)
+    s = load_study(p, tmp_path / "out")
+    assert [(t.case, t.seed) for t in s.tasks()] == [("a0.5", 2), ("a0.5", 3), ("b0.4", 1)]
+    bad = _write_study(tmp_path, body.replace("seeds = [2, 3]", "seeds = [2, 2]"))
+    with pytest.raises(StudyError, match=r"group\[0\]\.seeds"):
+        load_study(bad, tmp_path / "out")
+    p = _write_study(tmp_path, body)
+    with pytest.raises(StudyError, match="--seeds"):
+        run_study(p, tmp_path / "out", executor=LocalExecutor("cpu", workers=1), progress=False, seeds=[7])
+    res = run_study(p, tmp_path / "out", executor=LocalExecutor("cpu", workers=1), progress=False, seeds=[1])
+    assert res.failed == 0
+    assert {(r["case"], r["seed"]): r["status"] for r in res.rows} == {
+        ("a0.5", 2): "pending",
+        ("a0.5", 3): "pending",
+        ("b0.4", 1): "done",
+    }
+
+
+def test_lattice_study_changes_only_the_insertion():
+    """configs/study/jin2025_lattice.toml, the other side of the preparation experiment, against jin2025.toml: the
+    same 8 elongated and flat cases by name, seeds 1-3 (the first three of jin2025's), and each run's config equal
+    to jin2025's but deposition.insertion (lattice instead of random) and, for tall A3-B2, the longer first settling
+    stage its 2.95 m lattice needs (deposition.max_time 1.2 s). Exact comparison of the expanded configs."""
+    lat = load_study(ROOT / "configs/study/jin2025_lattice.toml", "/nonexistent/study")
+    main_ = {(t.case, t.seed): t.config for t in load_study(ROOT / "configs/study/jin2025.toml", "/x").tasks()}
+    assert len(lat.cases) == 8 and len(lat.tasks()) == 24
+    for t in lat.tasks():
+        ref = copy.deepcopy(main_[(t.case, t.seed)])
+        assert ref["deposition"].pop("insertion") == "random" and t.config["deposition"].pop("insertion") == "lattice"
+        if t.case == "tall_A3_B2":
+            assert (t.config["deposition"].pop("max_time"), ref["deposition"].pop("max_time")) == (1.2, 0.6)
+        assert t.config == ref, t.case
 
 
 def test_man2021_dt_changes_only_the_time_step():
@@ -237,9 +289,11 @@ def test_per_gpu_table(tmp_path):
         d.mkdir()
         lines = [",".join(fields)] + [f"short_A1_B2,{seed},{st},{w},GPU" for seed, st, w in rows]
         (d / "study.csv").write_text("\n".join(lines) + "\n")
-        (d / "study.log").write_text(f"study exit 130 after 99 s\nstudy exit 0 after {45 if k == 1 else 15} s\n")
-    passes = {k: per_gpu_table.pass_record(tmp_path / f"k{k}", tmp_path / f"k{k}" / "study.log") for k in (1, 3)}
+        (d / "study.log").write_text(f"study exit 130 after 99 s\nstudy exit 0 after {45 if k == 1 else 15.0} s\n")
+    passes = {str(k): per_gpu_table.pass_record(tmp_path / f"k{k}", tmp_path / f"k{k}" / "study.log") for k in (1, 3)}
+    passes["3m"] = passes["3"] | {"makespan_s": 11.0}  # the same runs under MPS, in 11 s: gain 3
     t = per_gpu_table.table(passes)
+    assert t["passes"]["3m"]["mps"] and t["passes"]["3m"]["gain_vs_one_at_a_time"] == pytest.approx(3.0, rel=1e-12)
     assert t["t_1_s"] == pytest.approx(11.0, rel=1e-12)
     k3 = t["passes"]["3"]
     assert k3["runs"] == 3 and k3["makespan_s"] == 15.0
@@ -380,15 +434,22 @@ def _hold_workers_mid_case(proc: subprocess.Popen, out: Path, timeout: float) ->
     pytest.fail("no worker could be held with a finished and a partial run")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, "twice"], ids=["SIGKILL", "SIGINT", "SIGINT-twice"])
+@pytest.mark.parametrize(
+    "sig",
+    [signal.SIGKILL, signal.SIGINT, "twice", "pid-SIGINT", "pid-SIGTERM"],
+    ids=["SIGKILL", "SIGINT", "SIGINT-twice", "pid-SIGINT", "pid-SIGTERM"],
+)
 def test_killed_study_restarts_without_losing_work(tmp_path, sig):
     """The local executor killed (SIGKILL, as a scheduler would) or interrupted (SIGINT to its process group, as
     Ctrl-C in a terminal; once, so the workers finish their block and checkpoint, or twice, so the study stops at
-    once and its workers die with it) while one run is finished and another part-way: its worker processes end
-    with it (no run directory changes afterwards); on one Ctrl-C the study exits 130, on two it dies by SIGINT
-    (the shell's 130), and records no failure. The same command again skips the finished run (bytes unchanged),
-    resumes the partial one from its checkpoint (its summary says resumed) and ends with every run exactly once in
-    the table (the reference: the study's three (case, seed))."""
+    once and its workers die with it; or SIGINT or SIGTERM to the study's own pid alone, as ``kill`` and
+    ``timeout`` send, which the study passes on to its workers) while one run is finished and another part-way: its
+    worker processes end with it (no run directory changes afterwards); on one signal the study exits 130 (SIGINT)
+    or 143 (SIGTERM), on two it dies by SIGINT (the shell's 130), and records no failure. After a signal to the pid,
+    the table lists the part-way run as interrupted and resumable with its checkpoint's time, and its worker log
+    ends in one line, not a traceback. The same command again skips the finished run (bytes unchanged), resumes
+    the partial one from its checkpoint (its summary says resumed) and ends with every run exactly once in the
+    table (the reference: the study's three (case, seed))."""
     body = 'seeds = [1, 2, 3]\n[[group]]\nname = "mu{friction}"\n[group.vary]\n"material.friction" = [0.5]\n'
     p = _write_study(tmp_path, body)
     base = (tmp_path / "base.toml").read_text().replace("end_time = 0.15", "end_time = 0.4")
@@ -413,7 +474,12 @@ def test_killed_study_restarts_without_losing_work(tmp_path, sig):
         # case and to wait for it, whatever the scheduling: then either the workers go on (one Ctrl-C: they finish
         # their block and checkpoint) or a second Ctrl-C ends the wait at once (they die with the study)
         workers = _hold_workers_mid_case(proc, out, timeout=240)
-        os.killpg(proc.pid, signal.SIGINT)
+        if sig == "pid-SIGTERM":
+            os.kill(proc.pid, signal.SIGTERM)
+        elif sig == "pid-SIGINT":
+            os.kill(proc.pid, signal.SIGINT)
+        else:
+            os.killpg(proc.pid, signal.SIGINT)
         wait_msg = re.compile(r"stopping: waiting for [12] running cases? to write a checkpoint")
         t_end = time.time() + 30
         while not wait_msg.search((tmp_path / "study.err").read_text()) and time.time() < t_end:
@@ -427,9 +493,19 @@ def test_killed_study_restarts_without_losing_work(tmp_path, sig):
                     os.kill(w, signal.SIGCONT)
     rc = proc.wait(timeout=120)
     # one Ctrl-C: the study unwinds and exits 130; a second one ends it by SIGINT at once (a shell reports 130)
-    assert rc == {signal.SIGKILL: -signal.SIGKILL, signal.SIGINT: 130, "twice": -signal.SIGINT}[sig]
+    expected = {signal.SIGKILL: -signal.SIGKILL, signal.SIGINT: 130, "twice": -signal.SIGINT}
+    assert rc == (expected | {"pid-SIGINT": 130, "pid-SIGTERM": 143})[sig]
     if sig != signal.SIGKILL:
         assert not list((out / "logs").glob("*.failed.json"))
+    if str(sig).startswith("pid-"):
+        rows = {(x["case"], x["seed"]): x for x in json.loads((out / "study.json").read_text())["rows"]}
+        for d in _runs_state(out)[1]:
+            row = rows[("mu0.5", int(d.name.removeprefix("seed")))]
+            assert row["status"] == "interrupted"
+            assert re.fullmatch(r"interrupted at (deposition stage [123]/3, )?t = [0-9.e-]+ s, resumable", row["error"])
+            last = (out / "logs" / f"mu0.5_{d.name}.log").read_text().strip().splitlines()[-1]
+            assert re.fullmatch(r"interrupted; checkpoint at .*, resumable", last), last
+        assert not any("Traceback" in f.read_text() for f in (out / "logs").glob("*.log"))
     err.close()
     time.sleep(1.5)
     snap = {f: (f.stat().st_mtime_ns, f.stat().st_size) for f in (out / "runs").rglob("*") if f.is_file()}
