@@ -9,8 +9,9 @@ configuration fields and the run's scalar metrics; aggregate: one per case) and 
   after the paper's figures (``fig4_shape.png`` ... ``fig13_energies.png``; see ``docs/report.md``),
 - ``summary_table.md`` there (per case: seeds, normalised runout and height, energy balance, narrow-phase
   failures, wall time, device),
-- ``findings.md`` and ``findings.json`` in the study directory: the five findings of the paper
-  (as ``docs/report.md`` states them) checked against the study's numbers, one verdict each.
+- ``findings.md`` and ``findings.json`` in the study directory (in the figure directory when one is given): the
+  five findings of the paper (as ``docs/report.md`` states them) checked against the study's numbers, one verdict
+  each.
 
 Statistics over seeds are recomputed from the rows with status ``done`` (mean, sample standard deviation with
 ddof = 1, undefined for a single seed): the definition of ``study.json``'s aggregate. Metrics a row lacks but the
@@ -483,6 +484,7 @@ def finding_1(study: Study) -> Finding:
     for h in HEIGHTS:
         cs = a_series(study, h)
         if not cs:
+            parts.missing.append(f"{h} A series (no {h} cases)")
             continue
         for hi, lo in ((1, 0.5), (1, 2), (0.5, 1 / 3), (2, 3)):
             ch, cl = _pick(cs, hi), _pick(cs, lo)
@@ -508,6 +510,7 @@ def finding_2(study: Study) -> Finding:
     for h in HEIGHTS:
         cs = b_series(study, h)
         if not cs:
+            parts.missing.append(f"{h} B series (no {h} cases)")
             continue
         parts.missing += [f"{h} B{b:g}" for b in (2.0, 3.0, 4.0, 5.0) if _pick(cs, B=b) is None]
         parts.missing += [f"{h} B{c.B:g} (not run)" for c in cs if not c.stat("normalized_runout").ok]
@@ -541,6 +544,7 @@ def finding_3(study: Study) -> Finding:
     for h in HEIGHTS:
         cs = _theta_cases(study, h)
         if not cs:
+            parts.missing.append(f"{h} orientation series (no {h} cases)")
             continue
         dur = _duration_key(cs)
         c0 = _pick(cs, theta=0.0)
@@ -550,11 +554,13 @@ def finding_3(study: Study) -> Finding:
             parts.greater(f"{h} {dur} theta0 > theta{th:g}", c0, ct, dur)
         values.append(_values(f"{h} runout", cs, "normalized_runout", lambda c: f"θ{c.theta:g}"))
         values.append(_values(f"{h} {dur} [s]", cs, dur, lambda c: f"θ{c.theta:g}"))
+        if any(_finite(r.get("front_end_time")) for c in cs for r in c.done):  # runs that record the front
+            values.append(_values(f"{h} front_end_time [s]", cs, "front_end_time", lambda c: f"θ{c.theta:g}"))
     return parts.finding(
         3,
         "theta ~ 0 gives a clearly shorter runout than other angles; its motion lasts longest (~3.1 s)",
         "A3-B2: (L_f-L_i)/L_i at theta 45, 90, 135 > theta 0; duration (collapse_duration, else the stop time) "
-        "at theta 0 > the others; short and tall",
+        "at theta 0 > the others; short and tall (front_end_time, the end of the front's advance, where recorded)",
         values,
     )
 
@@ -576,6 +582,8 @@ def finding_4(study: Study) -> Finding:
     parts, values = _Parts(), []
     for h, best in (("short", 135.0), ("tall", 90.0)):
         cs = _theta_cases(study, h)
+        if not cs:
+            parts.missing.append(f"{h} orientation series (no {h} cases)")
         if cs:
             cb = _pick(cs, theta=best)
             for th in sorted({0.0, 45.0, 90.0, 135.0} - {best}):
@@ -603,11 +611,16 @@ def finding_5(study: Study) -> Finding:
     """Tall columns run out further (normalised) and stand lower than short ones; the kinetic peak lies in the
     transition window."""
     parts, values = _Parts(), []
-    for cs in shape_series(study, "short"):
-        ct = _pick(shape_series(study, "tall"), A=cs.A, B=cs.B)
-        if ct is None:
-            continue
+    short, tall = shape_series(study, "short"), shape_series(study, "tall")
+    for c in tall:  # a tall case without its short one compares nothing
+        if _pick(short, A=c.A, B=c.B) is None:
+            parts.missing.append(f"A{_fa(c.A)}-B{c.B:g} short (not in the study)")
+    for cs in short:
         lab = f"A{_fa(cs.A)}-B{cs.B:g}"
+        ct = _pick(tall, A=cs.A, B=cs.B)
+        if ct is None:
+            parts.missing.append(f"{lab} tall (not in the study)")
+            continue
         parts.greater(f"{lab} runout tall > short", ct, cs, "normalized_runout")
         parts.greater(f"{lab} height short > tall", cs, ct, "normalized_height")
         r, z = ("normalized_runout", "normalized_height")
@@ -975,6 +988,50 @@ def _fig_time_series(study: Study, out: _Out, name: str, key: str, ylabel: str, 
     _curve_grid(study, out, name, grid, False, title)
 
 
+PAPER_THETA0_END = 3.1
+"""[s] The paper's end of motion of the tall theta = 0 column ("until about 3.1 s", section 3.2)."""
+
+
+def _fig_kinetic_tail(study: Study, out: _Out) -> None:
+    """The deposit's kinetic energy / E_p0 against time on a log scale, each run of the A3-B2 orientation series
+    (colour per angle), with the rest threshold of the runs' config, each run's ``front_end_time`` (a dot on its
+    curve) and the paper's 3.1 s: which measure of the end of motion the paper's duration is closest to."""
+    name = "fig13_kinetic_tail.png"
+    heights = [h for h in HEIGHTS if _theta_cases(study, h)]
+    if not heights:
+        return out.skip(name, "no orientation-series cases")
+    fig, axes = _figure(1, len(heights), 5.4 * len(heights), 3.8)
+    for j, h in enumerate(heights):
+        ax = axes[0, j]
+        thresholds = set()
+        for i, c in enumerate(sorted(_theta_cases(study, h), key=lambda c: c.theta)):
+            for k, row in enumerate(c.done):
+                run = study.run_data(row)
+                if run is None or "deposit_kinetic_energy" not in run.series:
+                    continue
+                t = np.asarray(run.series["time"], np.float64)
+                ke = np.asarray(run.series["deposit_kinetic_energy"], np.float64) / _e0(row, run.series)
+                label = f"θ{c.theta:g} (n={len(c.done)})" if k == 0 else None
+                ax.semilogy(t, np.maximum(ke, 1e-12), color=f"C{i}", lw=0.9, alpha=0.8, label=label)
+                te = row.get("front_end_time")
+                if _finite(te):
+                    ax.semilogy([te], [max(float(np.interp(te, t, ke)), 1e-12)], "o", color=f"C{i}", ms=4)
+                cfg = _run_config(study, row, run) or {}
+                rest = cfg.get("rest", {}).get("ke_ratio")
+                if _finite(rest):
+                    thresholds.add(float(rest))
+        for r in sorted(thresholds):
+            ax.axhline(r, color="k", ls=":", lw=0.8, label=f"rest: {r:g} E_p0")
+        ax.axvline(PAPER_THETA0_END, color="k", ls="--", lw=0.8, label="paper: θ0 moves until 3.1 s")
+        ax.set_title(f"{h} columns, A3-B2 orientation series", fontsize=9)
+        ax.set_xlabel("time after gate removal [s]")
+        ax.set_ylabel("deposit kinetic energy / E_p0")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Tail of the kinetic energy (each seed; dots: front_end_time) ({study.name})")
+    out.save(fig, name)
+
+
 def _polar_columns(study: Study, cases: Sequence[Case]) -> list[float | None]:
     """Requested orientation-frame times (0, 0.1, 0.25, 0.5 s stored in some case) and None for the last."""
     runs = [study.first_run(c) for c in cases]
@@ -1133,6 +1190,7 @@ def _all_figures(study: Study, o: _Out) -> None:
     _fig_contours(study, o, "fig11_velocity_orientation", orientation_series, (0.1, 0.25, 0.5), 3, "orientation")
     _fig_polar(study, o)
     _fig_energies(study, o, "fig13_energies.png", orientation_series, "orientation")
+    _fig_kinetic_tail(study, o)
     _fig_tube(study, o)
 
 
@@ -1157,7 +1215,7 @@ def report(study_dir: str | Path, out: str | Path | None = None) -> ReportResult
     _all_figures(study, o)
     o.paths.append(write_summary_table(study, fig_dir / "summary_table.md"))
     findings = evaluate_findings(study)
-    o.paths += write_findings(findings, study.path, end_wall_runs(study))
+    o.paths += write_findings(findings, fig_dir if out is not None else study.path, end_wall_runs(study))
     return ReportResult(study.path, fig_dir, o.paths, findings, o.skipped, study.warnings)
 
 

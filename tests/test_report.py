@@ -310,7 +310,22 @@ def test_failed_row_and_no_frames(tmp_path: Path) -> None:
     assert any(s.startswith("skipped fig10_orientation.png") for s in res.skipped)
     assert R.read_study_dir(root).cases["short_A1_B2"].stat("normalized_runout").n == 3
     assert "| short_A1_B2 | column | 3/4 |" in (tmp_path / "figs" / "summary_table.md").read_text()
-    assert res.findings[0].verdict == "holds"
+    # short columns only: finding 1 rests on its 8 short comparisons and says that the tall ones are missing
+    assert res.findings[0].verdict == "holds (partial: 8 compared, 1 missing)"
+    assert res.findings[0].missing == ["tall A series (no tall cases)"]
+    # the findings go to the figure directory given (the study directory is left as it was)
+    assert (tmp_path / "figs" / "findings.md").is_file() and not (root / "findings.md").exists()
+
+
+def test_finding_5_without_tall_columns_is_partial(tmp_path: Path) -> None:
+    """Reference: a study of short columns only has none of finding 5's tall-against-short comparisons; its
+    verdict rests on the kinetic-peak times alone and must say so (partial), naming each shape case's missing tall
+    column, rather than "holds" with nothing missing."""
+    cases = [("short", A, 2.0, None) for A in (0.5, 1.0, 2.0)]
+    f = R.evaluate_findings(R.read_study_dir(make_study(tmp_path, holds_model, cases, h5=False)))[4]
+    assert f.missing == [f"A{a}-B2 tall (not in the study)" for a in ("1/2", "1", "2")]
+    assert f.verdict.endswith(f"(partial: {len(f.comparisons)} compared, 3 missing)")
+    assert all("peak KE_t" in c.label for c in f.comparisons)
 
 
 def test_tube_study(tmp_path: Path) -> None:
