@@ -13,6 +13,14 @@ from sqwarp.config import ConfigError, load_config  # noqa: E402
 from sqwarp.shapes import Superquadric  # noqa: E402
 
 
+def warp_messages(on: bool = True) -> None:
+    """Show (``on=True``) or hide Warp's start-up banner and module-load lines, which sqwarp hides by default
+    (``SQWARP_WARP_VERBOSE=1`` shows them for a whole process); see :func:`sqwarp._warp.warp_messages`."""
+    from sqwarp._warp import warp_messages as _messages
+
+    _messages(on)
+
+
 def run(config, out=None, device=None, **kwargs):
     """Run one simulation from a config (path, TOML text, dict or Config) into a run directory; see
     :func:`sqwarp.runner.run` for the arguments and the returned :class:`~sqwarp.runner.RunResult`."""
@@ -21,4 +29,4 @@ def run(config, out=None, device=None, **kwargs):
     return _run(config, out=out, device=device, **kwargs)
 
 
-__all__ = ["ConfigError", "Superquadric", "__version__", "load_config", "run"]
+__all__ = ["ConfigError", "Superquadric", "__version__", "load_config", "run", "warp_messages"]

@@ -1,12 +1,14 @@
 # SPDX-License-Identifier: Apache-2.0
 """Warp start-up without noise, on every supported Warp version (``warp-lang`` 1.19 and 1.20, pyproject.toml).
 
-- :func:`quiet_warp` silences Warp's start-up banner ("Warp 1.x initialized: ...") and its per-module load lines
-  ("Module ... load on device 'cpu' took ...") while keeping its warnings and errors. Warp 1.19 and 1.20 both
-  filter their messages by ``wp.config.log_level`` (``wp.LOG_INFO`` by default); older Warp versions had the
-  boolean ``wp.config.quiet`` instead, which 1.19 and 1.20 no longer read (assigning it there is silently
-  ignored). The helper sets whichever the installed Warp has. ``SQWARP_WARP_VERBOSE=1`` leaves Warp's settings
-  as they are (its banner and load lines are shown).
+- :func:`quiet_warp` (called when ``sqwarp.kernels`` is imported, so library use is as quiet as the command line;
+  :func:`warp_messages` turns the messages back on) silences Warp's start-up banner ("Warp 1.x initialized: ...")
+  and its per-module load lines ("Module ... load on device 'cpu' took ...") while keeping its warnings and
+  errors. Warp 1.19 and 1.20 both filter their messages by ``wp.config.log_level`` (``wp.LOG_INFO`` by default);
+  older Warp versions had the boolean ``wp.config.quiet`` instead, which 1.19 and 1.20 no longer read (assigning
+  it there is silently ignored). The helper sets whichever the installed Warp has. ``SQWARP_WARP_VERBOSE=1``
+  leaves Warp's settings as they are (its banner and load lines are shown), and so does a choice made with
+  :func:`warp_messages`.
 - :func:`init_warp` (the command line's start-up) is ``quiet_warp(); wp.init()``, and on a machine without an
   NVIDIA driver it also drops the one line Warp's native library prints when it cannot load the CUDA driver
   ("Warp CUDA warning: Could not find or load the NVIDIA CUDA driver. GPU execution will not be available.").
@@ -30,9 +32,12 @@ VERBOSE_ENV = "SQWARP_WARP_VERBOSE"
 """Environment variable: set (non-empty, not "0") to keep Warp's banner, module-load lines and driver warning."""
 
 
+_CHOSEN: list[bool] = []  # what warp_messages() was last asked for (empty: nothing asked)
+
+
 def warp_verbose() -> bool:
-    """True when ``SQWARP_WARP_VERBOSE`` asks for Warp's own output."""
-    return os.environ.get(VERBOSE_ENV, "") not in ("", "0")
+    """True when ``SQWARP_WARP_VERBOSE`` asks for Warp's own output, or :func:`warp_messages` turned it on."""
+    return os.environ.get(VERBOSE_ENV, "") not in ("", "0") or (bool(_CHOSEN) and _CHOSEN[-1])
 
 
 def quiet_warp() -> None:
@@ -41,7 +46,7 @@ def quiet_warp() -> None:
     Call it before ``wp.init()`` for the banner; the load lines are filtered whenever a module loads. Does nothing
     when ``SQWARP_WARP_VERBOSE`` is set (:func:`warp_verbose`).
     """
-    if warp_verbose():
+    if warp_verbose() or _CHOSEN:  # the user's choice stands
         return
     import warp as wp
 
@@ -49,6 +54,20 @@ def quiet_warp() -> None:
         wp.config.log_level = max(int(wp.config.log_level), int(getattr(wp, "LOG_WARNING", 30)))
     else:  # older Warp
         wp.config.quiet = True
+
+
+def warp_messages(on: bool = True) -> None:
+    """Show (``on``) or hide Warp's start-up banner and module-load lines from now on. sqwarp hides them (its
+    kernels package calls :func:`quiet_warp` on import, as the command line does); this brings them back for a
+    session, as ``SQWARP_WARP_VERBOSE=1`` does for a process. The banner is printed by ``wp.init()``, so turn the
+    messages on before the first kernel runs to see it."""
+    import warp as wp
+
+    _CHOSEN.append(bool(on))
+    if hasattr(wp.config, "log_level"):
+        wp.config.log_level = int(getattr(wp, "LOG_INFO", 20)) if on else int(getattr(wp, "LOG_WARNING", 30))
+    else:  # older Warp
+        wp.config.quiet = not on
 
 
 def nvidia_driver_present() -> bool:
@@ -112,7 +131,7 @@ def init_warp(device: str | None = None) -> None:
         wp.init()
 
 
-__all__ = ["VERBOSE_ENV", "init_warp", "nvidia_driver_present", "quiet_warp", "warp_verbose"]
+__all__ = ["VERBOSE_ENV", "init_warp", "nvidia_driver_present", "quiet_warp", "warp_messages", "warp_verbose"]
 
 
 def host_query_device() -> str:

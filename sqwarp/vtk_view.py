@@ -96,7 +96,7 @@ def render_frame(
     Args:
         run_dir: The run directory. png_path: Output PNG. index: Frame index (-1: the last).
         resolution: Glyph resolution. window_size: Pixels (width, height). contacts: Add the contact panel
-            (needs ``vtk/contacts.pvd``: ``output.vtk_contacts = true``).
+            (needs ``vtk/contacts.pvd``: ``output.vtk_contacts = true``; FileNotFoundError saying so without it).
         clim: Speed colour range [m/s] (default: 0 to the frame's largest speed).
 
     Returns:
@@ -108,6 +108,12 @@ def render_frame(
 
     ensure_offscreen()
     run_dir = Path(run_dir)
+    if contacts and not any((d / "contacts.pvd").exists() for d in (run_dir, run_dir / "vtk")):
+        raise FileNotFoundError(
+            f"{run_dir} holds no contact network (vtk/contacts.pvd): the run was made with output.vtk_contacts = "
+            "false; run it with output.vtk_contacts = true (sqwarp demo does), or call render_frame with "
+            "contacts=False"
+        )
     t, frame = read_frames(run_dir)[index]
     walls = read_frames(run_dir, "walls")[index][1] if (run_dir / "vtk" / "walls.pvd").exists() else None
     p = pv.Plotter(off_screen=True, window_size=window_size, shape=(1, 2 if contacts else 1), border=False)

@@ -159,6 +159,23 @@ def test_resume_needs_something_to_resume(tmp_path, device):
         assert (_snapshot(d) if d.exists() else None) == before
 
 
+def test_existing_run_directory_from_python_names_the_arguments(finished, tmp_path, device):
+    """Reference: the README's order of use (the demo command writes runs/demo, then the Python example runs).
+    From Python, a finished run directory given again without resume or overwrite is refused naming the
+    arguments run() takes (``resume=True``, ``overwrite=True``), not only the command line's flags; and the
+    README's Python example writes a directory of its own, not the one its first command has just written."""
+    import re
+    from pathlib import Path
+
+    with pytest.raises(RunDirError) as ei:
+        run(_tiny(device), out=finished.out, device=device, progress=False)
+    assert "resume=True" in str(ei.value) and "overwrite=True" in str(ei.value) and "--resume" in str(ei.value)
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    demo_out = re.search(r"sqwarp demo --out (\S+)", readme).group(1)
+    py_outs = re.findall(r'sqwarp\.run\([^)]*out="([^"]+)"', readme)
+    assert py_outs and demo_out not in py_outs, (demo_out, py_outs)
+
+
 def test_resume_with_overwrite_refused(finished, tmp_path, device):
     """Reference: the finished run directory before (mtimes and bytes of every file). --resume with --overwrite
     is refused by the API (RunDirError) and the CLI (exit 2) before anything happens: overwrite would otherwise

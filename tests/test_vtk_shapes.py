@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -318,3 +319,32 @@ def test_tiny_run_frames_match_result_h5(tiny_vtk_run):
         force = np.asarray(m.point_data["force"])
         assert np.isfinite(force).all() and np.abs(force).max() > 0
         assert np.isfinite(m.point_data["torque"]).all()
+
+
+def test_paraview_page_pyvista_example(tiny_vtk_run, tmp_path):
+    """The PyVista block of docs/paraview.md, run as written on a run with the contact network (the demo's
+    settings: ``output.vtk_contacts = true``), offscreen: it reads every frame, builds the glyphs and writes the
+    PNG. Without the network (the contact files removed), ``render_frame(..., contacts=True)`` stops with a
+    FileNotFoundError that names ``output.vtk_contacts``."""
+    import re
+    import shutil
+
+    from sqwarp.render import ensure_offscreen
+    from sqwarp.vtk_view import render_frame
+
+    ensure_offscreen()
+    page = (Path(__file__).resolve().parent.parent / "docs" / "paraview.md").read_text()
+    block = re.search(r"## PyVista.*?```python\n(.*?)```", page, re.S).group(1)
+    assert 'render_frame("runs/demo", "frame.png", index=-1, contacts=True)' in block
+    code = block.replace('"runs/demo"', repr(str(tiny_vtk_run.out))).replace(
+        '"frame.png"', repr(str(tmp_path / "f.png"))
+    )
+    pv.OFF_SCREEN = True
+    exec(compile(code, "docs/paraview.md", "exec"), {})
+    assert (tmp_path / "f.png").stat().st_size > 0
+    bare = tmp_path / "bare"
+    shutil.copytree(tiny_vtk_run.out, bare)
+    for f in (bare / "vtk").glob("contacts*"):
+        f.unlink()
+    with pytest.raises(FileNotFoundError, match="output.vtk_contacts = true"):
+        render_frame(bare, tmp_path / "g.png", contacts=True)
