@@ -22,7 +22,8 @@ from pathlib import Path
 
 def makespan(log: Path) -> float | None:
     """Seconds of the study call, from ``study exit RC after N s`` in its log (None if absent)."""
-    found = re.findall(r"study exit -?\d+ after (\d+) s", log.read_text(errors="replace")) if log.is_file() else []
+    text = log.read_text(errors="replace") if log.is_file() else ""
+    found = re.findall(r"study exit -?\d+ after ([0-9.]+) s", text)
     return float(found[-1]) if found else None
 
 
@@ -41,29 +42,32 @@ def pass_record(study_dir: Path, log: Path) -> dict:
     }
 
 
-def table(passes: dict[int, dict]) -> dict:
-    """Per K: runs, makespan, runs per hour and the gain against one run at a time (module docstring)."""
-    k1 = passes.get(1)
+def table(passes: dict[str, dict]) -> dict:
+    """Per pass (``K``, or ``Km`` for K under CUDA MPS): runs, makespan, runs per hour and the gain against one run
+    at a time (module docstring)."""
+    k1 = passes.get("1")
     t1 = statistics.fmean(k1["wall_s"][1:]) if k1 and len(k1["wall_s"]) > 1 else None
     out = {"t_1_s": t1, "passes": {}}
-    for k, p in sorted(passes.items()):
+    for k, p in passes.items():
         ms = p["makespan_s"]
         rate = 3600.0 * p["runs"] / ms if ms else None
-        gain = p["runs"] * t1 / ms if (t1 and ms and k != 1) else None
-        out["passes"][str(k)] = p | {"runs_per_hour": rate, "gain_vs_one_at_a_time": gain}
+        gain = p["runs"] * t1 / ms if (t1 and ms and k != "1") else None
+        out["passes"][k] = p | {"mps": k.endswith("m"), "runs_per_hour": rate, "gain_vs_one_at_a_time": gain}
     return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("passes", nargs="+", help="K=STUDY_DIR:LOG for each pass, e.g. 1=runs/gpu_k1:/tmp/out/k1.log")
+    ap.add_argument(
+        "passes", nargs="+", help="K=STUDY_DIR:LOG for each pass (K, or Km under MPS), e.g. 1=runs/gpu_k1:/tmp/k1.log"
+    )
     ap.add_argument("--json", default="", help="write the table here")
     a = ap.parse_args()
     passes = {}
     for spec in a.passes:
         k, rest = spec.split("=", 1)
         d, log = rest.split(":", 1)
-        passes[int(k)] = pass_record(Path(d), Path(log))
+        passes[k] = pass_record(Path(d), Path(log))
     t = table(passes)
     for k, p in t["passes"].items():
         print(
