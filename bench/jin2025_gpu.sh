@@ -8,7 +8,8 @@
 #      1.2x faster;
 #   2. the studies, at once (bench/study_streams.sh): configs/study/jin2025.toml (--per-gpu 5), jin2025_lattice.toml
 #      (1) and jin2025_tail.toml (2), with the finished runs carried in as runs/carry_gpu_<name> (summaries);
-#   3. the rest of the --per-gpu table: short K = 2, 8 and 8 under MPS, then tall K = 1, 4 and 4 under MPS.
+#   3. CUDA against CUDA (and, on the CPU afterwards, against the CPU) for one collapse (bench/divergence.py);
+#   4. the rest of the --per-gpu table: short K = 2, 8 and 8 under MPS, then tall K = 1, 4 and 4 under MPS.
 # Everything comes back under $OUT (slim study directories, logs, per_gpu_*.json, gpu.txt with the card).
 set -u
 OUT=${OUT:-/tmp/out}
@@ -37,6 +38,21 @@ if [ "$(left)" -gt 90 ] && ! { [ -f runs/gpu_jin2025/.done ] && [ -f runs/gpu_ji
   BUDGET=$(( $(left) - 60 )) bash bench/study_streams.sh \
     "configs/study/jin2025.toml 5" "configs/study/jin2025_lattice.toml 1" "configs/study/jin2025_tail.toml 2"
   [ "$mps" = 1 ] && { echo quit | nvidia-cuda-mps-control; sleep 1; }
+fi
+
+# CUDA against CUDA and against the CPU (bench/divergence.py): one short column, 0.2 s of its collapse from the
+# prepared column of a finished study run, in the deterministic mode and twice without it; the CPU side runs here
+src=runs/gpu_jin2025/runs/short_A1_B4/seed4
+if [ -f "$src/summary.json" ] && [ ! -f runs/div/.done ] && [ "$(left)" -gt 120 ]; then
+  mkdir -p runs/div "$OUT/div"
+  python3 bench/divergence.py config "$src" runs/div/det.toml --deterministic
+  python3 bench/divergence.py config "$src" runs/div/fast.toml
+  for r in det:det fast1:fast fast2:fast; do
+    python3 -m sqwarp.cli run "runs/div/${r#*:}.toml" --out "runs/div/${r%%:*}" --device cuda --quiet --overwrite
+  done
+  python3 bench/divergence.py compare runs/div/fast1 runs/div/fast2 --json "$OUT/div/cuda_fast_fast.json" | tail -4
+  cp "$src/prepared.h5" "$src/summary.json" "$OUT/div/" && cp runs/div/*.toml "$OUT/div/"
+  mkdir -p "$OUT/div/det" && cp runs/div/det/result.h5 runs/div/det/summary.json "$OUT/div/det/" && touch runs/div/.done
 fi
 
 for spec in "short_A1_B2:1:4 4:4 4m:4 2:4 8:8 8m:8" "tall_A1_B2:1:4 4:4 4m:4"; do
