@@ -29,6 +29,8 @@ ALLOWED_KERNEL_IMPORTERS = {
     "specialise on them",
     "sqwarp.runner": "energies of the sampled series and of E_p0 (energy kernel)",
     "sqwarp.scene.column": "the deposition's settling criterion (energy kernel)",
+    "sqwarp._warp": "Warp's message switches (quiet_warp, warp_messages), kept with the device code so that the "
+    "kernels package applies them on import",
 }
 """Host modules allowed to import ``sqwarp.kernels``, with the reason."""
 
