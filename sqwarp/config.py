@@ -197,7 +197,7 @@ SCHEMA: dict[str, dict[str, tuple[Callable, Any, str]]] = {
         "max_time": (
             POS,
             0.5,
-            "time cap of each settling stage [s]; at least the lattice top's fall to the column height",
+            "time cap of each settling stage [s]; at least the generated particles' fall to the column height",
         ),
         "min_time": (NONNEG, 0.02, "minimum duration of each settling stage [s]"),
         "insertion": (

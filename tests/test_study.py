@@ -65,6 +65,7 @@ def test_jin2025_expands_to_the_papers_24_cases():
     }
     assert len(s.tasks()) == 3 * 24 + 2 * len(five)
     random = {f"{h}_A{a}_B2" for h in ("short", "tall") for a in ("0.333", "0.5", "2", "3")}
+    random |= {f"{h}_A3_B2_theta{t}" for h in ("short", "tall") for t in (0, 45, 90, 135)}
     assert {c.name for c in s.cases if c.overrides.get("deposition.insertion") == "random"} == random
     by = {c.name: c.overrides for c in s.cases}
     assert by["tall_A0.333_B2"]["column.height"] == 0.18 and by["short_A0.333_B2"]["column.height"] == 0.06
@@ -105,16 +106,17 @@ def test_group_seeds_and_seed_selection(tmp_path):
 
 def test_lattice_study_changes_only_the_insertion():
     """configs/study/jin2025_lattice.toml, the other side of the preparation experiment, against jin2025.toml: the
-    same 8 elongated and flat cases by name, seeds 1-3 (the first three of jin2025's), and each run's config equal
-    to jin2025's but deposition.insertion (lattice instead of random) and, for tall A3-B2, the longer first settling
-    stage its 2.95 m lattice needs (deposition.max_time 1.2 s). Exact comparison of the expanded configs."""
+    same 16 elongated and flat cases by name (the aspect-ratio series' A != 1 and the orientation series), seeds
+    1-3 (1-5 for the short orientation series, as in jin2025), and each run's config equal to jin2025's but
+    deposition.insertion (lattice instead of random) and, for the tall A3-B2 columns, the longer first settling
+    stage their 2.95 m lattice needs (deposition.max_time 1.2 s). Exact comparison of the expanded configs."""
     lat = load_study(ROOT / "configs/study/jin2025_lattice.toml", "/nonexistent/study")
     main_ = {(t.case, t.seed): t.config for t in load_study(ROOT / "configs/study/jin2025.toml", "/x").tasks()}
-    assert len(lat.cases) == 8 and len(lat.tasks()) == 24
+    assert len(lat.cases) == 16 and len(lat.tasks()) == 3 * 16 + 2 * 4
     for t in lat.tasks():
         ref = copy.deepcopy(main_[(t.case, t.seed)])
         assert ref["deposition"].pop("insertion") == "random" and t.config["deposition"].pop("insertion") == "lattice"
-        if t.case == "tall_A3_B2":
+        if t.case.startswith("tall_A3_B2"):
             assert (t.config["deposition"].pop("max_time"), ref["deposition"].pop("max_time")) == (1.2, 0.6)
         assert t.config == ref, t.case
 
