@@ -1000,7 +1000,7 @@ def _fig_kinetic_tail(study: Study, out: _Out) -> None:
     heights = [h for h in HEIGHTS if _theta_cases(study, h)]
     if not heights:
         return out.skip(name, "no orientation-series cases")
-    fig, axes = _figure(1, len(heights), 5.4 * len(heights), 3.8)
+    fig, axes = _figure(1, len(heights), max(5.4 * len(heights), 8.0), 3.8)
     for j, h in enumerate(heights):
         ax = axes[0, j]
         thresholds = set()
