@@ -9,7 +9,7 @@ Deposition (``deposit``), as the paper does it:
    from the +x axis): on a lattice of bounding spheres (``deposition.insertion = "lattice"``; for elongated and
    flat particles it stands metres taller than the box), or by random sequential insertion with the exact
    overlap test into the column's footprint (``"random"``, :mod:`sqwarp.scene.insertion`; a packing fraction of
-   about 0.2-0.3, so the column starts a few column heights above the floor);
+   about 0.18-0.22, so the column starts 3-4 column heights above the floor);
 2. lock rotation, set particle and wall friction to 0, settle to equilibrium;
 3. trim: delete particles whose top is above the target height ``column.height``; settle again (still locked,
    frictionless);

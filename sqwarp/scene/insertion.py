@@ -2,7 +2,7 @@
 """Random sequential insertion: non-overlapping particles placed at random in a region, tested exactly.
 
 The dense alternative to the bounding-sphere lattice of :func:`sqwarp.scene.packing.lattice_pack` for the first
-step of a deposition (``column.insertion = "random"``). A lattice spaced by bounding spheres wastes most of its
+step of a deposition (``deposition.insertion = "random"``). A lattice spaced by bounding spheres wastes most of its
 volume on elongated and flat particles (an A3-B2 ellipsoid fills 6 % of its bounding cube), so a tall column of
 them starts metres above the floor; here the particles are placed where they fit, so the inserted column stands
 about ``0.7 H / packing`` tall (``packing`` the insertion's packing fraction).
@@ -16,9 +16,9 @@ Algorithm (random sequential addition, in rounds):
    (:meth:`sqwarp.solver.Solver.contact_geometry`: bounding-sphere and box filters, deepest-point solve) on
    particles enlarged by ``1 + gap``, so any two kept particles are apart by a margin far above the float32
    resolution of the test;
-3. keep a candidate that touches no placed particle and no candidate of the batch drawn before it (a candidate
-   that lost to an earlier one rejects the later ones it touches too: conservative, and independent of thread
-   order), append the kept ones and repeat.
+3. keep a candidate that touches no placed particle and no earlier candidate of the batch that was kept
+   (sequential addition in the order drawn, :func:`_sequential_keep`; independent of thread order), append the
+   kept ones and repeat.
 
 When a round keeps less than :data:`MIN_ACCEPT` of its candidates (the region is close to jammed), the region
 grows upward by a tenth of its height and the candidates are drawn from the new top slab (and one bounding

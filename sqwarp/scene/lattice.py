@@ -18,10 +18,11 @@ PHI_RCP = 0.62
 """Packing fraction used to size the generated lattice (about random close packing)."""
 RANDOM_PACKING_START = 0.35
 """Packing fraction of the region a random insertion starts from (above what random sequential addition reaches
-for any of the study's shapes, about 0.19-0.3: the region grows until the particles fit)."""
+for any of the study's shapes, 0.18-0.22: the region grows until the particles fit)."""
 RANDOM_PACKING_MIN = 0.15
 """Lowest packing fraction assumed for a random insertion when bounding its top up front (:func:`landing_time`);
-random sequential addition of the study's shapes stops growing its region at 0.19-0.3."""
+random sequential addition of the study's shapes stops growing its region at 0.18-0.22, and a run whose
+insertion ends above the bound stops with an error before it settles."""
 TUBE_SPACING = 1.03
 """Lattice spacing / bounding diameter of a tube run's lattice (a column's is ``column.spacing_factor``)."""
 
@@ -93,13 +94,13 @@ def generated_top(cfg: Config) -> float:
 
 
 def landing_time(cfg: Config) -> float:
-    """Free-fall time [s] from the top of the deposition's lattice down to the target height, sqrt(2 (z_top - H) /
-    |g|) (``z_top``: the top of the region the lattice fills, at or a few lattice spacings above its highest
-    particle; ``H``: ``column.height`` or ``tube.height``). Before then the highest particle is still above H
-    whatever the collisions do (they only slow it), so a first settling stage that ends earlier trims particles
-    that are still falling and the column ends up lower than H. Tall columns of particles whose bounding sphere is
-    much larger than the particle (elongated, flat) start from lattices metres tall: A3-B2 at H = 0.18 m needs
-    0.75 s."""
+    """Free-fall time [s] from the top of the deposition's generated particles down to the target height,
+    sqrt(2 (z_top - H) / |g|) (``z_top``: :func:`generated_top`, for a lattice the top of the region it fills, at
+    or a few lattice spacings above its highest particle; ``H``: ``column.height`` or ``tube.height``). Before then
+    the highest particle is still above H whatever the collisions do (they only slow it), so a first settling stage
+    that ends earlier trims particles that are still falling and the column ends up lower than H. Tall columns of
+    particles whose bounding sphere is much larger than the particle (elongated, flat) start from lattices metres
+    tall: A3-B2 at H = 0.18 m needs 0.75 s."""
     top = generated_top(cfg)
     tube = cfg.sections["run"]["kind"] == "tube"
     height = cfg.sections["tube" if tube else "column"]["height"]
