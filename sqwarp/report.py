@@ -440,6 +440,12 @@ class _Parts:
         self.items: list[Comparison] = []
         self.missing: list[str] = []
 
+    def no_cases(self, study: Study, label: str) -> None:
+        """A height of a series the study has no cases of: missing, in a study of columns (a study of tubes
+        tests none of the column findings, and says only that)."""
+        if study.column_cases():
+            self.missing.append(label)
+
     def add(self, label: str, a: Stat, b: Stat, a_name: str, b_name: str) -> None:
         if not (a.ok and b.ok):
             self.missing.append(label)
@@ -484,7 +490,7 @@ def finding_1(study: Study) -> Finding:
     for h in HEIGHTS:
         cs = a_series(study, h)
         if not cs:
-            parts.missing.append(f"{h} A series (no {h} cases)")
+            parts.no_cases(study, f"{h} A series (no {h} cases)")
             continue
         for hi, lo in ((1, 0.5), (1, 2), (0.5, 1 / 3), (2, 3)):
             ch, cl = _pick(cs, hi), _pick(cs, lo)
@@ -510,7 +516,7 @@ def finding_2(study: Study) -> Finding:
     for h in HEIGHTS:
         cs = b_series(study, h)
         if not cs:
-            parts.missing.append(f"{h} B series (no {h} cases)")
+            parts.no_cases(study, f"{h} B series (no {h} cases)")
             continue
         parts.missing += [f"{h} B{b:g}" for b in (2.0, 3.0, 4.0, 5.0) if _pick(cs, B=b) is None]
         parts.missing += [f"{h} B{c.B:g} (not run)" for c in cs if not c.stat("normalized_runout").ok]
@@ -544,7 +550,7 @@ def finding_3(study: Study) -> Finding:
     for h in HEIGHTS:
         cs = _theta_cases(study, h)
         if not cs:
-            parts.missing.append(f"{h} orientation series (no {h} cases)")
+            parts.no_cases(study, f"{h} orientation series (no {h} cases)")
             continue
         dur = _duration_key(cs)
         c0 = _pick(cs, theta=0.0)
@@ -583,7 +589,7 @@ def finding_4(study: Study) -> Finding:
     for h, best in (("short", 135.0), ("tall", 90.0)):
         cs = _theta_cases(study, h)
         if not cs:
-            parts.missing.append(f"{h} orientation series (no {h} cases)")
+            parts.no_cases(study, f"{h} orientation series (no {h} cases)")
         if cs:
             cb = _pick(cs, theta=best)
             for th in sorted({0.0, 45.0, 90.0, 135.0} - {best}):
