@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sqwarp: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
-        if args.command in ("study", "report"):
+        if args.command == "study":  # study_main says what its own interrupt means; this is a second one
             raise
         print(_interrupted_message(args, exc), file=sys.stderr)
         return exit_status(exc)
@@ -176,7 +176,7 @@ def _interrupted_message(args: argparse.Namespace, exc: KeyboardInterrupt) -> st
     """The one line printed on Ctrl-C: where the run stopped and the command that continues it."""
     from sqwarp.runner import RunInterrupted, checkpoint_position, run_state
 
-    if args.command == "render":
+    if args.command in ("render", "report"):
         return "\nsqwarp: interrupted"
     if isinstance(exc, RunInterrupted):
         if exc.time is not None:

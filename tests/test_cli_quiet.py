@@ -331,3 +331,25 @@ def test_interrupt_before_the_first_checkpoint_says_restart(tmp_path):
         "sqwarp: interrupted during deposition, before the first checkpoint: nothing to resume; the run must be "
         f"started again: sqwarp run {path} --out {out} --device cpu --overwrite"
     )
+
+
+def test_sigterm_during_report_is_one_line(tmp_path):
+    """SIGTERM to ``sqwarp report`` while it draws (its first figure written): exit status 143, one line saying it
+    was interrupted, no traceback (the committed study of results/ as input; its directory is left untouched)."""
+    root = Path(__file__).resolve().parent.parent
+    out = tmp_path / "report"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sqwarp.cli", "report", str(root / "results" / "jin2025"), "--out", str(out)],
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    t_end = time.time() + 120
+    while not (out.is_dir() and any(out.glob("*.png"))):
+        assert proc.poll() is None and time.time() < t_end, "the report ended before it could be stopped"
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    err = err.decode()
+    assert proc.returncode == 143, err[-2000:]
+    assert "Traceback" not in err and "sqwarp: interrupted" in err
