@@ -174,7 +174,9 @@ FIGURES = [
     "fig12_orientation_polar.png",
     "fig12_orientation_polar_tall.png",
     "fig13_energies.png",
+    "fig13_kinetic_tail.png",
 ]
+"""Every figure of a study with short and tall columns of the shape and orientation series."""
 
 
 @pytest.fixture(scope="module")

@@ -13,27 +13,12 @@ import json
 from pathlib import Path
 
 import pytest
+from test_report import FIGURES
 
 from sqwarp.report import report
 from sqwarp.study import load_study, run_study
 
 ROOT = Path(__file__).resolve().parent.parent
-FIGURES = {
-    "fig4_shape.png",
-    "fig5_velocity_contours.png",
-    "fig5_velocity_contours_tall.png",
-    "fig6_energies.png",
-    "fig7_energy_characteristics.png",
-    "fig8_coordination.png",
-    "fig9_mean_normal_force.png",
-    "fig10_orientation.png",
-    "fig11_velocity_orientation.png",
-    "fig11_velocity_orientation_tall.png",
-    "fig12_orientation_polar.png",
-    "fig12_orientation_polar_tall.png",
-    "fig13_energies.png",
-    "fig13_kinetic_tail.png",
-}
 
 
 @pytest.mark.parametrize("name", ["jin2025", "jin2025_lattice"])
@@ -51,7 +36,7 @@ def test_committed_study_rebuilds_from_the_repository(name, tmp_path):
     assert res.warnings == [], res.warnings
     names = {p.name for p in res.paths}
     if name == "jin2025":
-        assert res.skipped == [] and FIGURES <= names, (res.skipped, FIGURES - names)
+        assert res.skipped == [] and set(FIGURES) <= names, (res.skipped, set(FIGURES) - names)
     else:
         assert {"fig5_velocity_contours_tall.png", "fig11_velocity_orientation_tall.png"} <= names
     assert json.loads((tmp_path / "findings.json").read_text()) == json.loads((d / "findings.json").read_text())

@@ -79,16 +79,6 @@ class Insertion:
     below ``top``), ``growths`` (times the region grew), ``gap``."""
 
 
-def _orientations(count: int, orientation, rng: np.random.Generator) -> np.ndarray:
-    from sqwarp.scene.packing import random_quaternions, tilt_quaternion
-
-    if isinstance(orientation, str):
-        return random_quaternions(count, rng)
-    if orientation is None:
-        return np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (count, 1))
-    return np.tile(tilt_quaternion(float(orientation)), (count, 1))
-
-
 def _draw(
     shape: Superquadric, count: int, region: InsertionRegion, z_lo: float, orientation, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -96,8 +86,9 @@ def _draw(
     orientation does not fit the region at all (never for the study's regions)."""
     from sqwarp.metrics import axis_extents, support_function
     from sqwarp.quat import rotation_matrices
+    from sqwarp.scene.packing import orientations
 
-    q = _orientations(count, orientation, rng)
+    q = orientations(count, orientation, rng)
     semi = np.tile([shape.a, shape.b, shape.c], (count, 1))
     expo = np.tile([shape.m, shape.n], (count, 1))
     e = axis_extents(q, semi, expo)

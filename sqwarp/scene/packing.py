@@ -124,6 +124,20 @@ def tilt_quaternion(theta_deg: float) -> np.ndarray:
     return _canonical(np.array([0.0, math.sin(half), 0.0, math.cos(half)]))
 
 
+def orientations(count: int, orientation: Orientation, rng: np.random.Generator) -> np.ndarray:
+    """``count`` quaternions for an orientation setting (module docstring): ``"random"`` (uniform on SO(3), drawn
+    from ``rng``), a tilt angle [deg] (all the same, :func:`tilt_quaternion`) or ``None`` (identity).
+
+    Returns:
+        (count, 4) float64 unit quaternions (x, y, z, w).
+    """
+    if isinstance(orientation, str):
+        return random_quaternions(count, rng)
+    if orientation is None:
+        return np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (count, 1))
+    return np.tile(tilt_quaternion(float(orientation)), (count, 1))
+
+
 def _small_rotations(count: int, max_deg: float, rng: np.random.Generator) -> np.ndarray:
     """Rotations about uniformly random axes by angles uniform in [0, max_deg]."""
     axis = rng.standard_normal((count, 3))
@@ -271,12 +285,7 @@ def lattice_pack(
         rad = 0.5 * float(jitter) * (spacing - 2.0 * r_b) * g.uniform(0.0, 1.0, n) ** (1.0 / 3.0)
         pos = pos + d * rad[:, None]
 
-    if isinstance(orientation, str):
-        quat = random_quaternions(n, g)
-    elif orientation is None:
-        quat = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (n, 1))
-    else:
-        quat = np.tile(tilt_quaternion(float(orientation)), (n, 1))
+    quat = orientations(n, orientation, g)
     if oj > 0.0 and n > 0:
         quat = _canonical(_quat_mul(_small_rotations(n, oj, g), quat))
     return pos.astype(np.float64), quat.astype(np.float64)
@@ -403,6 +412,7 @@ __all__ = [
     "check_no_overlap",
     "lattice_capacity",
     "lattice_pack",
+    "orientations",
     "overlapping_pairs",
     "random_quaternions",
     "tilt_quaternion",
